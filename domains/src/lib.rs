@@ -1,0 +1,1 @@
+//! ofm-domains: throwing and stacking (work in progress).

@@ -1,0 +1,380 @@
+//! Networks generic over the scalar, batched over samples, with exact reverse-mode gradients.
+//!
+//! A network maps one transition — global features (e.g. the action), the observed features of
+//! each object involved, and each object's latent vector — to the outcome head's inputs. Every
+//! network implements [`Network::forward`] once, generic over [`Scalar`]; built-in layers also
+//! provide a batched `f64` path and an adjoint pass ([`Network::vjp_batch`]) that return
+//! gradients with respect to parameters *and* inputs. A user network that only implements the
+//! generic forward pass still trains: the default `vjp_batch` uses chunked forward mode (exact,
+//! slower).
+
+use crate::scalar::Scalar;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use std::fmt::Debug;
+
+/// How many objects one transition involves.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObjectCount {
+    /// Always exactly this many (the throwing MLP sees one ball).
+    Exactly(usize),
+    /// Any number in `min..=max` (the stacking network sees towers of 2–5 blocks).
+    Between {
+        /// Fewest objects.
+        min: usize,
+        /// Most objects.
+        max: usize,
+    },
+}
+
+impl ObjectCount {
+    /// Whether `n` objects are allowed.
+    pub fn admits(&self, n: usize) -> bool {
+        match *self {
+            ObjectCount::Exactly(k) => n == k,
+            ObjectCount::Between { min, max } => (min..=max).contains(&n),
+        }
+    }
+    /// The largest admissible count.
+    pub fn max(&self) -> usize {
+        match *self {
+            ObjectCount::Exactly(k) => k,
+            ObjectCount::Between { max, .. } => max,
+        }
+    }
+}
+
+/// Sizes of a network's inputs and outputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct IoDims {
+    /// Per-transition features (e.g. the action).
+    pub globals: usize,
+    /// Observed features per object.
+    pub object_features: usize,
+    /// Latent dimension per object.
+    pub latent: usize,
+    /// How many objects a transition involves.
+    pub objects: ObjectCount,
+    /// Network outputs (what the outcome head consumes).
+    pub outputs: usize,
+}
+
+/// A network's dimensions disagree with the model around it.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum BindError {
+    /// A dimension the network declares differs from the model's.
+    #[error("network expects {what} = {network}, the model has {model}")]
+    Mismatch {
+        /// Which dimension.
+        what: &'static str,
+        /// What the network declares.
+        network: usize,
+        /// What the model has.
+        model: usize,
+    },
+    /// The network cannot take the model's object counts.
+    #[error("network takes objects {network:?}, the model has {model:?}")]
+    ObjectCount {
+        /// What the network takes.
+        network: ObjectCount,
+        /// What the model declares.
+        model: ObjectCount,
+    },
+    /// The architecture's own configuration is invalid (e.g. a zero-width layer).
+    #[error("invalid architecture: {0}")]
+    Invalid(String),
+}
+
+/// One transition's input, over any scalar. `objects` is row-major `n_objects × object_features`,
+/// `latents` is row-major `n_objects × latent`; objects are listed in the transition's order
+/// (for towers: bottom to top).
+#[derive(Clone, Copy, Debug)]
+pub struct Sample<'a, D> {
+    /// Per-transition features.
+    pub globals: &'a [D],
+    /// Observed features of each object, row-major.
+    pub objects: &'a [D],
+    /// Latent of each object, row-major.
+    pub latents: &'a [D],
+    /// Number of objects.
+    pub n_objects: usize,
+}
+
+/// A batch of samples in `f64`, stored flat so layers run as matrix products.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Batch {
+    globals_dim: usize,
+    object_dim: usize,
+    latent_dim: usize,
+    /// `len × globals_dim`, row-major.
+    pub globals: Vec<f64>,
+    /// `total_objects × object_dim`, row-major.
+    pub objects: Vec<f64>,
+    /// `total_objects × latent_dim`, row-major.
+    pub latents: Vec<f64>,
+    /// `offsets[i]..offsets[i+1]` are sample i's objects; length `len + 1`.
+    pub offsets: Vec<usize>,
+}
+
+impl Batch {
+    /// An empty batch for inputs of these sizes.
+    pub fn new(globals_dim: usize, object_dim: usize, latent_dim: usize) -> Self {
+        Batch {
+            globals_dim,
+            object_dim,
+            latent_dim,
+            globals: Vec::new(),
+            objects: Vec::new(),
+            latents: Vec::new(),
+            offsets: vec![0],
+        }
+    }
+
+    /// An empty batch sized for `dims`.
+    pub fn for_dims(dims: &IoDims) -> Self {
+        Self::new(dims.globals, dims.object_features, dims.latent)
+    }
+
+    /// Removes all samples, keeping the allocations.
+    pub fn clear(&mut self) {
+        self.globals.clear();
+        self.objects.clear();
+        self.latents.clear();
+        self.offsets.clear();
+        self.offsets.push(0);
+    }
+
+    /// Appends one sample. Panics if the slice lengths are inconsistent with the batch's sizes
+    /// (a programming error: user data is validated before it reaches a batch).
+    pub fn push(&mut self, globals: &[f64], objects: &[f64], latents: &[f64]) {
+        assert_eq!(globals.len(), self.globals_dim, "globals length");
+        let n = if self.latent_dim > 0 {
+            latents.len() / self.latent_dim
+        } else if self.object_dim > 0 {
+            objects.len() / self.object_dim
+        } else {
+            0
+        };
+        assert_eq!(objects.len(), n * self.object_dim, "objects length");
+        assert_eq!(latents.len(), n * self.latent_dim, "latents length");
+        self.globals.extend_from_slice(globals);
+        self.objects.extend_from_slice(objects);
+        self.latents.extend_from_slice(latents);
+        let last = *self.offsets.last().expect("offsets start with 0");
+        self.offsets.push(last + n);
+    }
+
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.offsets.len() - 1
+    }
+
+    /// Whether the batch holds no samples.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Total number of objects over all samples.
+    pub fn total_objects(&self) -> usize {
+        *self.offsets.last().expect("offsets start with 0")
+    }
+
+    /// Global-feature width.
+    pub fn globals_dim(&self) -> usize {
+        self.globals_dim
+    }
+    /// Per-object feature width.
+    pub fn object_dim(&self) -> usize {
+        self.object_dim
+    }
+    /// Per-object latent width.
+    pub fn latent_dim(&self) -> usize {
+        self.latent_dim
+    }
+
+    /// Sample `i` as a borrowed [`Sample`].
+    pub fn sample(&self, i: usize) -> Sample<'_, f64> {
+        let (a, b) = (self.offsets[i], self.offsets[i + 1]);
+        Sample {
+            globals: &self.globals[i * self.globals_dim..(i + 1) * self.globals_dim],
+            objects: &self.objects[a * self.object_dim..b * self.object_dim],
+            latents: &self.latents[a * self.latent_dim..b * self.latent_dim],
+            n_objects: b - a,
+        }
+    }
+}
+
+/// Gradients of a scalar loss with respect to everything a batch touched.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct BatchGrads {
+    /// dL/dθ, accumulated (summed over the batch); length `n_params`.
+    pub params: Vec<f64>,
+    /// dL/d(latents), same layout as [`Batch::latents`].
+    pub latents: Vec<f64>,
+    /// dL/d(globals), same layout as [`Batch::globals`].
+    pub globals: Vec<f64>,
+    /// dL/d(object features), same layout as [`Batch::objects`].
+    pub objects: Vec<f64>,
+}
+
+impl BatchGrads {
+    /// Zeroed gradients for a network with `n_params` parameters and this batch.
+    pub fn zeros(n_params: usize, batch: &Batch) -> Self {
+        BatchGrads {
+            params: vec![0.0; n_params],
+            latents: vec![0.0; batch.latents.len()],
+            globals: vec![0.0; batch.globals.len()],
+            objects: vec![0.0; batch.objects.len()],
+        }
+    }
+
+    /// Resizes for `batch` and zeroes everything, keeping allocations.
+    pub fn reset(&mut self, n_params: usize, batch: &Batch) {
+        fn fill(v: &mut Vec<f64>, n: usize) {
+            v.clear();
+            v.resize(n, 0.0);
+        }
+        fill(&mut self.params, n_params);
+        fill(&mut self.latents, batch.latents.len());
+        fill(&mut self.globals, batch.globals.len());
+        fill(&mut self.objects, batch.objects.len());
+    }
+}
+
+/// A named block of a flat parameter vector (a weight matrix or a bias).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ParamBlock {
+    /// E.g. `"layer0.weight"`.
+    pub name: String,
+    /// Offset into the flat vector.
+    pub offset: usize,
+    /// `(rows, cols)`; a bias is `(n, 1)`.
+    pub shape: (usize, usize),
+}
+
+impl ParamBlock {
+    /// Number of scalars in the block.
+    pub fn len(&self) -> usize {
+        self.shape.0 * self.shape.1
+    }
+    /// Whether the block is empty.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// The block's range in the flat vector.
+    pub fn range(&self) -> std::ops::Range<usize> {
+        self.offset..self.offset + self.len()
+    }
+}
+
+/// The named blocks of a network's flat parameter vector, in order.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ParamLayout {
+    /// Blocks in order; contiguous from offset 0.
+    pub blocks: Vec<ParamBlock>,
+}
+
+impl ParamLayout {
+    /// Appends a block and returns its offset.
+    pub fn push(&mut self, name: impl Into<String>, rows: usize, cols: usize) -> usize {
+        let offset = self.len();
+        self.blocks.push(ParamBlock {
+            name: name.into(),
+            offset,
+            shape: (rows, cols),
+        });
+        offset
+    }
+    /// Total number of parameters.
+    pub fn len(&self) -> usize {
+        self.blocks.last().map_or(0, |b| b.offset + b.len())
+    }
+    /// Whether there are no parameters.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// The block named `name`.
+    pub fn get(&self, name: &str) -> Option<&ParamBlock> {
+        self.blocks.iter().find(|b| b.name == name)
+    }
+}
+
+/// A network: a generic forward pass plus (optionally fast) batched gradients.
+///
+/// Implement [`io`](Network::io), [`layout`](Network::layout), [`init`](Network::init) and
+/// [`forward`](Network::forward); the batched methods have exact defaults.
+pub trait Network: Clone + Debug + Send + Sync {
+    /// Input and output sizes.
+    fn io(&self) -> IoDims;
+
+    /// Fits the network to the model's dimensions. Built-in architectures fill in their input
+    /// and output widths here; the default checks that [`io`](Network::io) already agrees.
+    fn bind(&mut self, model: &IoDims) -> Result<(), BindError> {
+        check_io(&self.io(), model)
+    }
+
+    /// The named blocks of the flat parameter vector.
+    fn layout(&self) -> ParamLayout;
+
+    /// Number of parameters.
+    fn n_params(&self) -> usize {
+        self.layout().len()
+    }
+
+    /// Fresh parameters drawn from `rng`.
+    fn init<R: Rng + ?Sized>(&self, rng: &mut R) -> Vec<f64>;
+
+    /// The network's outputs for one sample, over any scalar.
+    fn forward<D: Scalar>(&self, params: &[D], sample: &Sample<'_, D>) -> Vec<D>;
+
+    /// Outputs for a whole batch, row-major `batch.len() × outputs`, written into `out`.
+    fn forward_batch(&self, params: &[f64], batch: &Batch, out: &mut Vec<f64>) {
+        out.clear();
+        for i in 0..batch.len() {
+            out.extend(self.forward(params, &batch.sample(i)));
+        }
+    }
+
+    /// Reverse pass. Computes the batch's outputs, asks `cotangent(outputs, d_outputs)` for
+    /// dL/d(outputs) (`d_outputs` arrives zeroed, same layout as `outputs`), then *adds*
+    /// dL/dθ into `grads.params` and *writes* dL/d(inputs) into the other fields of `grads`
+    /// (which must be sized for the batch, e.g. by [`BatchGrads::reset`]).
+    ///
+    /// The default is exact chunked forward mode over the generic
+    /// [`forward`](Network::forward); built-in layers override it with an adjoint pass.
+    fn vjp_batch<F>(&self, params: &[f64], batch: &Batch, cotangent: F, grads: &mut BatchGrads)
+    where
+        F: FnMut(&[f64], &mut [f64]),
+    {
+        crate::network::fallback::vjp_by_forward_mode(self, params, batch, cotangent, grads)
+    }
+}
+
+/// Checks that a network's declared sizes equal the model's.
+pub fn check_io(network: &IoDims, model: &IoDims) -> Result<(), BindError> {
+    let pairs = [
+        ("globals", network.globals, model.globals),
+        ("object_features", network.object_features, model.object_features),
+        ("latent", network.latent, model.latent),
+        ("outputs", network.outputs, model.outputs),
+    ];
+    for (what, n, m) in pairs {
+        if n != m {
+            return Err(BindError::Mismatch {
+                what,
+                network: n,
+                model: m,
+            });
+        }
+    }
+    if network.objects != model.objects {
+        return Err(BindError::ObjectCount {
+            network: network.objects,
+            model: model.objects,
+        });
+    }
+    Ok(())
+}
+
+pub mod fallback;

@@ -1,0 +1,1 @@
+//! ofm-inference: engines (work in progress).
