@@ -145,24 +145,35 @@ impl Batch {
         self.offsets.push(0);
     }
 
-    /// Appends one sample. Panics if the slice lengths are inconsistent with the batch's sizes
-    /// (a programming error: user data is validated before it reaches a batch).
+    /// Appends one sample, inferring its object count from the latent (or feature) widths.
+    /// Use [`Batch::push_objects`] when both widths are zero. Panics if the slice lengths are
+    /// inconsistent with the batch's sizes (a programming error: user data is validated
+    /// before it reaches a batch).
     pub fn push(&mut self, globals: &[f64], objects: &[f64], latents: &[f64]) {
+        let n = latents
+            .len()
+            .checked_div(self.latent_dim)
+            .or_else(|| objects.len().checked_div(self.object_dim))
+            .unwrap_or(0);
+        self.push_objects(globals, objects, latents, n);
+    }
+
+    /// Appends one sample of `n_objects` objects. Panics on inconsistent lengths.
+    pub fn push_objects(
+        &mut self,
+        globals: &[f64],
+        objects: &[f64],
+        latents: &[f64],
+        n_objects: usize,
+    ) {
         assert_eq!(globals.len(), self.globals_dim, "globals length");
-        let n = if self.latent_dim > 0 {
-            latents.len() / self.latent_dim
-        } else if self.object_dim > 0 {
-            objects.len() / self.object_dim
-        } else {
-            0
-        };
-        assert_eq!(objects.len(), n * self.object_dim, "objects length");
-        assert_eq!(latents.len(), n * self.latent_dim, "latents length");
+        assert_eq!(objects.len(), n_objects * self.object_dim, "objects length");
+        assert_eq!(latents.len(), n_objects * self.latent_dim, "latents length");
         self.globals.extend_from_slice(globals);
         self.objects.extend_from_slice(objects);
         self.latents.extend_from_slice(latents);
         let last = *self.offsets.last().expect("offsets start with 0");
-        self.offsets.push(last + n);
+        self.offsets.push(last + n_objects);
     }
 
     /// Number of samples.
@@ -355,7 +366,11 @@ pub trait Network: Clone + Debug + Send + Sync {
 pub fn check_io(network: &IoDims, model: &IoDims) -> Result<(), BindError> {
     let pairs = [
         ("globals", network.globals, model.globals),
-        ("object_features", network.object_features, model.object_features),
+        (
+            "object_features",
+            network.object_features,
+            model.object_features,
+        ),
         ("latent", network.latent, model.latent),
         ("outputs", network.outputs, model.outputs),
     ];
@@ -377,4 +392,18 @@ pub fn check_io(network: &IoDims, model: &IoDims) -> Result<(), BindError> {
     Ok(())
 }
 
+pub mod activation;
+pub mod architecture;
+pub mod dense;
+pub mod ensemble;
 pub mod fallback;
+pub mod graph;
+mod kernel;
+pub mod mlp;
+
+pub use activation::Activation;
+pub use architecture::Architecture;
+pub use dense::Dense;
+pub use ensemble::{Ensemble, member_rng};
+pub use graph::{GraphNet, Relation};
+pub use mlp::Mlp;

@@ -1,0 +1,360 @@
+//! A multilayer perceptron over a fixed number of objects, optionally re-injecting the latents
+//! before every layer (the throwing network).
+
+use super::activation::Activation;
+use super::dense::{Dense, Layer, Stack, Tape};
+use super::kernel;
+use super::{Batch, BatchGrads, BindError, IoDims, Network, ObjectCount, ParamLayout, Sample};
+use crate::scalar::Scalar;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use std::cell::Cell;
+
+/// A multilayer perceptron.
+///
+/// The first layer reads `[globals, every object's features, every object's latent]` (objects
+/// in the transition's order, each block flattened row by row); with
+/// [`reinject_latents`](Mlp::reinject_latents) every later layer reads
+/// `[previous hidden layer, every object's latent]`. Hidden layers use the configured
+/// activation (default ReLU); the output layer is linear. The number of objects is fixed
+/// (`ObjectCount::Exactly(k)`); for variable object counts use
+/// [`GraphNet`](super::graph::GraphNet).
+///
+/// Input and output widths come from the model when it [binds](Network::bind) the network, so
+/// `Mlp::new([16, 64])` needs no dimensions up front. The throwing network — two globals, one
+/// ball with a 2-d latent, two outputs — has layers 4 → 16, 18 → 64, 66 → 2:
+///
+/// ```
+/// use ofm_dsl::network::{IoDims, Network, ObjectCount, mlp::Mlp};
+/// let mut net = Mlp::new([16, 64]).relu().reinject_latents();
+/// net.bind(&IoDims { globals: 2, object_features: 0, latent: 2,
+///                    objects: ObjectCount::Exactly(1), outputs: 2 })?;
+/// assert_eq!(net.n_params(), (4 * 16 + 16) + (18 * 64 + 64) + (66 * 2 + 2));
+/// # Ok::<(), ofm_dsl::network::BindError>(())
+/// ```
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[must_use]
+pub struct Mlp {
+    hidden: Vec<usize>,
+    #[serde(default)]
+    activation: Activation,
+    #[serde(default)]
+    reinject_latents: bool,
+    /// The model's dimensions, once bound.
+    #[serde(default)]
+    dims: Option<IoDims>,
+}
+
+impl Mlp {
+    /// An MLP with these hidden-layer widths (possibly none: a single linear layer), ReLU
+    /// activations and no latent re-injection, not yet bound to a model.
+    pub fn new(hidden: impl IntoIterator<Item = usize>) -> Self {
+        Mlp {
+            hidden: hidden.into_iter().collect(),
+            activation: Activation::Relu,
+            reinject_latents: false,
+            dims: None,
+        }
+    }
+
+    /// Sets the hidden layers' activation.
+    pub fn activation(self, activation: Activation) -> Self {
+        Mlp { activation, ..self }
+    }
+
+    /// Shorthand for `.activation(Activation::Relu)` (the default).
+    pub fn relu(self) -> Self {
+        self.activation(Activation::Relu)
+    }
+
+    /// Shorthand for `.activation(Activation::Tanh)`.
+    pub fn tanh(self) -> Self {
+        self.activation(Activation::Tanh)
+    }
+
+    /// Concatenates the objects' latents to the input of every layer after the first.
+    pub fn reinject_latents(self) -> Self {
+        Mlp {
+            reinject_latents: true,
+            ..self
+        }
+    }
+
+    /// Hidden-layer widths.
+    pub fn hidden(&self) -> &[usize] {
+        &self.hidden
+    }
+
+    /// The hidden layers' activation.
+    pub fn nonlinearity(&self) -> Activation {
+        self.activation
+    }
+
+    /// Whether the latents are re-injected before every layer.
+    pub fn reinjects_latents(&self) -> bool {
+        self.reinject_latents
+    }
+
+    /// The model dimensions the network is bound to, if any.
+    pub fn dims(&self) -> Option<&IoDims> {
+        self.dims.as_ref()
+    }
+
+    /// `(objects, latent rows re-injected into later layers, first layer's input width)`.
+    fn shape(&self) -> (usize, usize, usize) {
+        let d = self.io();
+        let k = d.objects.max();
+        let extra = if self.reinject_latents {
+            k * d.latent
+        } else {
+            0
+        };
+        (k, extra, d.globals + k * (d.object_features + d.latent))
+    }
+
+    /// The layers with their parameter offsets.
+    fn layers(&self) -> Vec<Layer> {
+        let (_, extra, in0) = self.shape();
+        let outputs = self.io().outputs;
+        let mut layers = Vec::with_capacity(self.hidden.len() + 1);
+        let mut offset = 0;
+        let mut inputs = in0;
+        for (i, &w) in self.hidden.iter().chain([&outputs]).enumerate() {
+            let last = i == self.hidden.len();
+            let dense = Dense::new(inputs, w);
+            layers.push(Layer {
+                dense,
+                offset,
+                act: if last {
+                    Activation::Identity
+                } else {
+                    self.activation
+                },
+            });
+            offset += dense.n_params();
+            inputs = w + extra;
+        }
+        layers
+    }
+}
+
+/// Reusable buffers of the batched passes (one set per thread; see [`with_scratch`]).
+#[derive(Debug, Default)]
+struct Scratch {
+    tape: Tape,
+    extra: Vec<f64>,
+    out: Vec<f64>,
+    dout: Vec<f64>,
+    g: Vec<f64>,
+    dx0: Vec<f64>,
+    dextra: Vec<f64>,
+}
+
+thread_local! {
+    static SCRATCH: Cell<Scratch> = Cell::new(Scratch::default());
+}
+
+/// Runs `f` with this thread's scratch buffers. They are moved out for the duration, so a
+/// re-entrant call (e.g. from inside a cotangent callback) just gets fresh buffers.
+fn with_scratch<T>(f: impl FnOnce(&mut Scratch) -> T) -> T {
+    let mut s = SCRATCH.take();
+    let r = f(&mut s);
+    SCRATCH.set(s);
+    r
+}
+
+impl Mlp {
+    /// Batched forward into the scratch tape (feature-major); returns the layers and `n`.
+    fn forward_tape(&self, params: &[f64], batch: &Batch, s: &mut Scratch) -> Vec<Layer> {
+        let d = self.io();
+        let (k, extra, in0) = self.shape();
+        let n = batch.len();
+        debug_assert!(self.dims.is_some(), "Mlp used before binding");
+        debug_assert_eq!(batch.total_objects(), n * k, "Mlp batch object count");
+        let layers = self.layers();
+        let (g, kf, kl) = (d.globals, k * d.object_features, k * d.latent);
+        let x0 = s.tape.input(&layers, in0, n);
+        transpose_into(n, g, &batch.globals, &mut x0[..g * n]);
+        transpose_into(n, kf, &batch.objects, &mut x0[g * n..(g + kf) * n]);
+        transpose_into(n, kl, &batch.latents, &mut x0[(g + kf) * n..in0 * n]);
+        s.extra.clear();
+        if extra > 0 {
+            s.extra.extend_from_slice(&x0[(g + kf) * n..in0 * n]);
+        }
+        Stack {
+            layers: &layers,
+            extra_rows: extra,
+        }
+        .forward(params, &s.extra, &mut s.tape);
+        layers
+    }
+}
+
+/// Writes the sample-major `n × w` matrix `src` feature-major (`w × n`) into `dst`.
+fn transpose_into(n: usize, w: usize, src: &[f64], dst: &mut [f64]) {
+    kernel::transpose(n, w, src, w, dst);
+}
+
+impl Network for Mlp {
+    /// The bound dimensions; before binding, all widths are 0 and objects `Exactly(0)`.
+    fn io(&self) -> IoDims {
+        self.dims.unwrap_or(IoDims {
+            globals: 0,
+            object_features: 0,
+            latent: 0,
+            objects: ObjectCount::Exactly(0),
+            outputs: 0,
+        })
+    }
+
+    /// Takes the model's widths. The model must give a fixed object count of at least one,
+    /// at least one input and one output; hidden widths must be positive. Binding again
+    /// replaces the dimensions (parameters drawn before no longer fit).
+    fn bind(&mut self, model: &IoDims) -> Result<(), BindError> {
+        let k = match model.objects {
+            ObjectCount::Exactly(k) if k >= 1 => k,
+            other => {
+                return Err(BindError::ObjectCount {
+                    network: ObjectCount::Exactly(other.max().max(1)),
+                    model: other,
+                });
+            }
+        };
+        if let Some(i) = self.hidden.iter().position(|&w| w == 0) {
+            return Err(BindError::Invalid(format!(
+                "Mlp hidden layer {i} has width 0"
+            )));
+        }
+        if model.outputs == 0 {
+            return Err(BindError::Invalid("Mlp with 0 outputs".into()));
+        }
+        if model.globals + k * (model.object_features + model.latent) == 0 {
+            return Err(BindError::Invalid("Mlp with 0 inputs".into()));
+        }
+        self.dims = Some(*model);
+        Ok(())
+    }
+
+    fn layout(&self) -> ParamLayout {
+        let mut layout = ParamLayout::default();
+        for (i, l) in self.layers().iter().enumerate() {
+            layout.push(format!("layer{i}.weight"), l.dense.outputs, l.dense.inputs);
+            layout.push(format!("layer{i}.bias"), l.dense.outputs, 1);
+        }
+        layout
+    }
+
+    fn n_params(&self) -> usize {
+        self.layers().iter().map(|l| l.dense.n_params()).sum()
+    }
+
+    /// He-uniform weights (gain of the activation; 1 for the linear output layer) and zero
+    /// biases; see [`Dense::init`].
+    fn init<R: Rng + ?Sized>(&self, rng: &mut R) -> Vec<f64> {
+        let layers = self.layers();
+        let mut p = vec![0.0; self.n_params()];
+        for l in &layers {
+            let gain = if l.act == Activation::Identity {
+                1.0
+            } else {
+                l.act.gain()
+            };
+            l.dense
+                .init(gain, rng, &mut p[l.offset..l.offset + l.dense.n_params()]);
+        }
+        p
+    }
+
+    fn forward<D: Scalar>(&self, params: &[D], sample: &Sample<'_, D>) -> Vec<D> {
+        debug_assert!(self.dims.is_some(), "Mlp used before binding");
+        let layers = self.layers();
+        let mut x: Vec<D> = Vec::with_capacity(self.shape().2);
+        x.extend_from_slice(sample.globals);
+        x.extend_from_slice(sample.objects);
+        x.extend_from_slice(sample.latents);
+        let mut y = Vec::new();
+        for (i, l) in layers.iter().enumerate() {
+            y.clear();
+            l.dense
+                .forward_into(&params[l.offset..l.offset + l.dense.n_params()], &x, &mut y);
+            if i + 1 == layers.len() {
+                break;
+            }
+            x.clear();
+            x.extend(y.iter().map(|&v| l.act.apply(v)));
+            if self.reinject_latents {
+                x.extend_from_slice(sample.latents);
+            }
+        }
+        y
+    }
+
+    fn forward_batch(&self, params: &[f64], batch: &Batch, out: &mut Vec<f64>) {
+        with_scratch(|s| {
+            let layers = self.forward_tape(params, batch, s);
+            let o = self.io().outputs;
+            out.clear();
+            out.resize(batch.len() * o, 0.0);
+            kernel::transpose(o, batch.len(), s.tape.output(&layers), batch.len(), out);
+        });
+    }
+
+    /// Adjoint pass: one matrix product per layer and direction over the whole batch.
+    fn vjp_batch<F>(&self, params: &[f64], batch: &Batch, mut cotangent: F, grads: &mut BatchGrads)
+    where
+        F: FnMut(&[f64], &mut [f64]),
+    {
+        with_scratch(|s| {
+            let d = self.io();
+            let (k, extra, in0) = self.shape();
+            let n = batch.len();
+            let o = d.outputs;
+            let layers = self.forward_tape(params, batch, s);
+            s.out.clear();
+            s.out.resize(n * o, 0.0);
+            kernel::transpose(o, n, s.tape.output(&layers), n, &mut s.out);
+            s.dout.clear();
+            s.dout.resize(n * o, 0.0);
+            cotangent(&s.out, &mut s.dout);
+            s.g.resize(o * n, 0.0);
+            kernel::transpose(n, o, &s.dout, o, &mut s.g);
+            s.dx0.resize(in0 * n, 0.0);
+            s.dextra.clear();
+            s.dextra.resize(extra * n, 0.0);
+            Stack {
+                layers: &layers,
+                extra_rows: extra,
+            }
+            .backward(
+                params,
+                &mut s.tape,
+                &s.g,
+                &mut grads.params,
+                Some(&mut s.dx0),
+                false,
+                &mut s.dextra,
+            );
+            let (g, kf, kl) = (d.globals, k * d.object_features, k * d.latent);
+            if extra > 0 {
+                for (a, b) in s.dx0[(g + kf) * n..].iter_mut().zip(&s.dextra) {
+                    *a += b;
+                }
+            }
+            kernel::transpose(g, n, &s.dx0[..g * n], n, &mut grads.globals[..n * g]);
+            kernel::transpose(
+                kf,
+                n,
+                &s.dx0[g * n..(g + kf) * n],
+                n,
+                &mut grads.objects[..n * kf],
+            );
+            kernel::transpose(
+                kl,
+                n,
+                &s.dx0[(g + kf) * n..in0 * n],
+                n,
+                &mut grads.latents[..n * kl],
+            );
+        });
+    }
+}

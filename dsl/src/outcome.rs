@@ -1,0 +1,473 @@
+//! Outcome likelihoods p(y | network outputs): the heads that turn a network's outputs into a
+//! distribution over the observed outcome.
+//!
+//! Built in: a Gaussian with heteroscedastic scale σ = min_scale + e^s (two outputs: μ, s) or a
+//! fixed scale (one output: μ), and a Bernoulli on logits (one output). A user likelihood
+//! implements [`Likelihood`] with one generic log-density.
+
+use crate::distributions::{
+    Bernoulli as BernoulliDist, bernoulli_logit_log_prob, normal_log_density,
+};
+use crate::scalar::{Dual64, Scalar, sigmoid};
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use std::fmt::Debug;
+
+/// An outcome that a likelihood cannot take.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum OutcomeError {
+    /// The outcome is NaN or infinite.
+    #[error("outcome {value} is not finite")]
+    NotFinite {
+        /// The offending value.
+        value: f64,
+    },
+    /// A binary outcome is neither 0 nor 1.
+    #[error("binary outcome must be 0 or 1, got {value}")]
+    NotBinary {
+        /// The offending value.
+        value: f64,
+    },
+    /// Invalid likelihood configuration (e.g. a non-positive scale).
+    #[error("invalid likelihood parameter {name} = {value}")]
+    BadParameter {
+        /// Parameter name.
+        name: &'static str,
+        /// The offending value.
+        value: f64,
+    },
+}
+
+/// The conditional distribution of y for one network output (one member, one latent value).
+/// Predictive mixtures, entropies and acquisition functions are built from these.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Conditional {
+    /// N(mean, std²).
+    Gaussian {
+        /// Mean.
+        mean: f64,
+        /// Standard deviation.
+        std: f64,
+    },
+    /// Bernoulli(p) on {0, 1}.
+    Bernoulli {
+        /// P(y = 1).
+        p: f64,
+    },
+}
+
+impl Conditional {
+    /// log p(y).
+    pub fn log_density(&self, y: f64) -> f64 {
+        match *self {
+            Conditional::Gaussian { mean, std } => normal_log_density(y, mean, std),
+            Conditional::Bernoulli { p } => {
+                if y >= 0.5 {
+                    p.ln()
+                } else {
+                    (-p).ln_1p()
+                }
+            }
+        }
+    }
+    /// E[y].
+    pub fn mean(&self) -> f64 {
+        match *self {
+            Conditional::Gaussian { mean, .. } => mean,
+            Conditional::Bernoulli { p } => p,
+        }
+    }
+    /// Var[y].
+    pub fn variance(&self) -> f64 {
+        match *self {
+            Conditional::Gaussian { std, .. } => std * std,
+            Conditional::Bernoulli { p } => p * (1.0 - p),
+        }
+    }
+    /// P(Y ≤ y).
+    pub fn cdf(&self, y: f64) -> f64 {
+        match *self {
+            Conditional::Gaussian { mean, std } => {
+                0.5 * statrs::function::erf::erfc(-(y - mean) / (std * std::f64::consts::SQRT_2))
+            }
+            Conditional::Bernoulli { p } => {
+                if y < 0.0 {
+                    0.0
+                } else if y < 1.0 {
+                    1.0 - p
+                } else {
+                    1.0
+                }
+            }
+        }
+    }
+    /// Entropy in nats (differential for the Gaussian).
+    pub fn entropy(&self) -> f64 {
+        match *self {
+            Conditional::Gaussian { std, .. } => {
+                0.5 * (1.0 + (2.0 * std::f64::consts::PI).ln()) + std.ln()
+            }
+            Conditional::Bernoulli { p } => crate::distributions::bernoulli_entropy_pub(p),
+        }
+    }
+    /// One draw.
+    pub fn draw<R: Rng + ?Sized>(&self, rng: &mut R) -> f64 {
+        match *self {
+            Conditional::Gaussian { mean, std } => {
+                let e: f64 = StandardNormal.sample(rng);
+                mean + std * e
+            }
+            Conditional::Bernoulli { p } => {
+                let b = BernoulliDist::from_prob(p.clamp(0.0, 1.0)).expect("clamped probability");
+                use crate::distributions::Draw;
+                if b.draw(rng) { 1.0 } else { 0.0 }
+            }
+        }
+    }
+    /// The distribution of `shift + scale·y` (un-normalising a Gaussian outcome); Bernoulli
+    /// outcomes are never rescaled.
+    pub fn affine(&self, shift: f64, scale: f64) -> Conditional {
+        match *self {
+            Conditional::Gaussian { mean, std } => Conditional::Gaussian {
+                mean: shift + scale * mean,
+                std: scale.abs() * std,
+            },
+            b => b,
+        }
+    }
+}
+
+/// An outcome likelihood: how many network outputs it reads and a generic log-density.
+pub trait Likelihood: Clone + Debug + Send + Sync {
+    /// Network outputs this head consumes.
+    fn n_outputs(&self) -> usize;
+    /// log p(y | outputs), generic over the scalar (y in the model's normalised units).
+    fn log_likelihood<D: Scalar>(&self, outputs: &[D], y: f64) -> D;
+    /// Whether `y` is a valid outcome.
+    fn check_outcome(&self, y: f64) -> Result<(), OutcomeError>;
+    /// The conditional distribution of y given these outputs.
+    fn conditional(&self, outputs: &[f64]) -> Conditional;
+    /// Whether outcomes are continuous (and so may be z-scored).
+    fn is_continuous(&self) -> bool;
+    /// Checks the head's own parameters (called by the model builder).
+    fn validate(&self) -> Result<(), OutcomeError> {
+        Ok(())
+    }
+    /// log p(y | outputs) and its gradient w.r.t. the outputs (written into `grad`).
+    /// The default uses one forward-mode pass per output.
+    fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
+        let mut duals: Vec<Dual64> = outputs.iter().map(|&o| Dual64::from(o)).collect();
+        let mut value = 0.0;
+        for j in 0..outputs.len() {
+            duals[j].eps = 1.0;
+            let lp = self.log_likelihood(&duals, y);
+            value = lp.re;
+            grad[j] = lp.eps;
+            duals[j].eps = 0.0;
+        }
+        if outputs.is_empty() {
+            value = self.log_likelihood::<f64>(outputs, y);
+        }
+        value
+    }
+}
+
+/// How a Gaussian outcome's scale is set.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum GaussianScale {
+    /// σ = min_scale + e^s with s the network's second output.
+    Heteroscedastic {
+        /// Floor on σ (normalised units).
+        min_scale: f64,
+    },
+    /// σ fixed; the network outputs only μ.
+    Fixed {
+        /// The scale.
+        sigma: f64,
+    },
+}
+
+/// A Gaussian outcome head. Build with [`Gaussian::heteroscedastic`] or [`Gaussian::fixed`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Gaussian {
+    /// The scale model.
+    pub scale: GaussianScale,
+}
+
+impl Gaussian {
+    /// y ~ N(μ, (min_scale + e^s)²); default min_scale 0.1 (the paper's throwing head).
+    pub fn heteroscedastic() -> Self {
+        Gaussian {
+            scale: GaussianScale::Heteroscedastic { min_scale: 0.1 },
+        }
+    }
+    /// Sets the floor on σ.
+    #[must_use]
+    pub fn min_scale(self, min_scale: f64) -> Self {
+        Gaussian {
+            scale: GaussianScale::Heteroscedastic { min_scale },
+        }
+    }
+    /// y ~ N(μ, σ²) with σ fixed.
+    pub fn fixed(sigma: f64) -> Self {
+        Gaussian {
+            scale: GaussianScale::Fixed { sigma },
+        }
+    }
+    /// Checks the scale parameters.
+    pub fn validate(&self) -> Result<(), OutcomeError> {
+        match self.scale {
+            GaussianScale::Heteroscedastic { min_scale }
+                if !(min_scale >= 0.0 && min_scale.is_finite()) =>
+            {
+                Err(OutcomeError::BadParameter {
+                    name: "min_scale",
+                    value: min_scale,
+                })
+            }
+            GaussianScale::Fixed { sigma } if !(sigma > 0.0 && sigma.is_finite()) => {
+                Err(OutcomeError::BadParameter {
+                    name: "sigma",
+                    value: sigma,
+                })
+            }
+            _ => Ok(()),
+        }
+    }
+    fn sigma<D: Scalar>(&self, outputs: &[D]) -> D {
+        match self.scale {
+            GaussianScale::Heteroscedastic { min_scale } => outputs[1].exp() + min_scale,
+            GaussianScale::Fixed { sigma } => D::from(sigma),
+        }
+    }
+}
+
+/// A Bernoulli outcome on the network's single output, read as a logit.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Bernoulli;
+
+impl Bernoulli {
+    /// y ~ Bernoulli(σ(output)).
+    pub fn logits() -> Self {
+        Bernoulli
+    }
+}
+
+impl Likelihood for Gaussian {
+    fn n_outputs(&self) -> usize {
+        match self.scale {
+            GaussianScale::Heteroscedastic { .. } => 2,
+            GaussianScale::Fixed { .. } => 1,
+        }
+    }
+    fn log_likelihood<D: Scalar>(&self, outputs: &[D], y: f64) -> D {
+        normal_log_density(D::from(y), outputs[0], self.sigma(outputs))
+    }
+    fn check_outcome(&self, y: f64) -> Result<(), OutcomeError> {
+        if y.is_finite() {
+            Ok(())
+        } else {
+            Err(OutcomeError::NotFinite { value: y })
+        }
+    }
+    fn conditional(&self, outputs: &[f64]) -> Conditional {
+        Conditional::Gaussian {
+            mean: outputs[0],
+            std: self.sigma(outputs),
+        }
+    }
+    fn is_continuous(&self) -> bool {
+        true
+    }
+    fn validate(&self) -> Result<(), OutcomeError> {
+        Gaussian::validate(self)
+    }
+    fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
+        let sigma = self.sigma(outputs);
+        let u = (y - outputs[0]) / sigma;
+        grad[0] = u / sigma;
+        if let GaussianScale::Heteroscedastic { .. } = self.scale {
+            // d/ds of −½u² − ln σ with dσ/ds = e^s = σ − min_scale.
+            grad[1] = (u * u - 1.0) / sigma * (sigma - self.min_scale_value());
+        }
+        normal_log_density(y, outputs[0], sigma)
+    }
+}
+
+impl Gaussian {
+    fn min_scale_value(&self) -> f64 {
+        match self.scale {
+            GaussianScale::Heteroscedastic { min_scale } => min_scale,
+            GaussianScale::Fixed { .. } => 0.0,
+        }
+    }
+}
+
+impl Likelihood for Bernoulli {
+    fn n_outputs(&self) -> usize {
+        1
+    }
+    fn log_likelihood<D: Scalar>(&self, outputs: &[D], y: f64) -> D {
+        bernoulli_logit_log_prob(outputs[0], y >= 0.5)
+    }
+    fn check_outcome(&self, y: f64) -> Result<(), OutcomeError> {
+        if y == 0.0 || y == 1.0 {
+            Ok(())
+        } else {
+            Err(OutcomeError::NotBinary { value: y })
+        }
+    }
+    fn conditional(&self, outputs: &[f64]) -> Conditional {
+        Conditional::Bernoulli {
+            p: sigmoid(outputs[0]),
+        }
+    }
+    fn is_continuous(&self) -> bool {
+        false
+    }
+    fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
+        let p = sigmoid(outputs[0]);
+        grad[0] = if y >= 0.5 { 1.0 - p } else { -p };
+        bernoulli_logit_log_prob(outputs[0], y >= 0.5)
+    }
+}
+
+/// The built-in outcome heads, as one serialisable type.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "likelihood", rename_all = "snake_case")]
+pub enum Outcome {
+    /// A Gaussian head.
+    Gaussian(Gaussian),
+    /// A Bernoulli-on-logits head.
+    Bernoulli(Bernoulli),
+}
+
+impl From<Gaussian> for Outcome {
+    fn from(g: Gaussian) -> Self {
+        Outcome::Gaussian(g)
+    }
+}
+impl From<Bernoulli> for Outcome {
+    fn from(b: Bernoulli) -> Self {
+        Outcome::Bernoulli(b)
+    }
+}
+
+macro_rules! dispatch {
+    ($self:ident, $l:ident => $e:expr) => {
+        match $self {
+            Outcome::Gaussian($l) => $e,
+            Outcome::Bernoulli($l) => $e,
+        }
+    };
+}
+
+impl Likelihood for Outcome {
+    fn n_outputs(&self) -> usize {
+        dispatch!(self, l => l.n_outputs())
+    }
+    fn log_likelihood<D: Scalar>(&self, outputs: &[D], y: f64) -> D {
+        dispatch!(self, l => l.log_likelihood(outputs, y))
+    }
+    fn check_outcome(&self, y: f64) -> Result<(), OutcomeError> {
+        dispatch!(self, l => l.check_outcome(y))
+    }
+    fn conditional(&self, outputs: &[f64]) -> Conditional {
+        dispatch!(self, l => l.conditional(outputs))
+    }
+    fn is_continuous(&self) -> bool {
+        dispatch!(self, l => l.is_continuous())
+    }
+    fn validate(&self) -> Result<(), OutcomeError> {
+        dispatch!(self, l => Likelihood::validate(l))
+    }
+    fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
+        dispatch!(self, l => l.log_likelihood_and_grad(outputs, y, grad))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The hand-written gradients equal forward mode (the trait's default) for every head.
+    #[test]
+    fn analytic_gradients_match_forward_mode() {
+        #[derive(Clone, Debug)]
+        struct ViaDefault<L>(L);
+        impl<L: Likelihood> Likelihood for ViaDefault<L> {
+            fn n_outputs(&self) -> usize {
+                self.0.n_outputs()
+            }
+            fn log_likelihood<D: Scalar>(&self, o: &[D], y: f64) -> D {
+                self.0.log_likelihood(o, y)
+            }
+            fn check_outcome(&self, y: f64) -> Result<(), OutcomeError> {
+                self.0.check_outcome(y)
+            }
+            fn conditional(&self, o: &[f64]) -> Conditional {
+                self.0.conditional(o)
+            }
+            fn is_continuous(&self) -> bool {
+                self.0.is_continuous()
+            }
+        }
+        let heads: Vec<(Outcome, Vec<f64>, f64)> = vec![
+            (Gaussian::heteroscedastic().into(), vec![0.3, -0.7], 1.1),
+            (Gaussian::fixed(0.4).into(), vec![0.3], -0.2),
+            (Bernoulli::logits().into(), vec![1.7], 1.0),
+            (Bernoulli::logits().into(), vec![-0.4], 0.0),
+        ];
+        for (head, out, y) in heads {
+            let mut g1 = vec![0.0; out.len()];
+            let mut g2 = vec![0.0; out.len()];
+            let v1 = head.log_likelihood_and_grad(&out, y, &mut g1);
+            let v2 = ViaDefault(head).log_likelihood_and_grad(&out, y, &mut g2);
+            assert!((v1 - v2).abs() < 1e-14);
+            for (a, b) in g1.iter().zip(&g2) {
+                assert!((a - b).abs() < 1e-13, "{head:?}: {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn heads_validate() {
+        assert!(Gaussian::fixed(0.0).validate().is_err());
+        assert!(
+            Gaussian::heteroscedastic()
+                .min_scale(-1.0)
+                .validate()
+                .is_err()
+        );
+        assert!(Bernoulli.check_outcome(0.5).is_err());
+        assert!(Gaussian::fixed(1.0).check_outcome(f64::NAN).is_err());
+    }
+
+    #[test]
+    fn conditional_moments_and_cdf() {
+        let g = Conditional::Gaussian {
+            mean: 1.0,
+            std: 2.0,
+        };
+        assert!((g.cdf(1.0) - 0.5).abs() < 1e-15);
+        // statrs 0.19's erfc is accurate to ~1e-11 here (measured 1.4e-11).
+        assert!(
+            (g.cdf(3.0) - 0.841_344_746_068_542_9).abs() < 1e-10,
+            "{}",
+            g.cdf(3.0)
+        );
+        let b = Conditional::Bernoulli { p: 0.3 };
+        assert!((b.variance() - 0.21).abs() < 1e-15);
+        assert!((b.log_density(1.0) - 0.3f64.ln()).abs() < 1e-15);
+        assert_eq!(
+            g.affine(2.0, 3.0),
+            Conditional::Gaussian {
+                mean: 5.0,
+                std: 6.0
+            }
+        );
+    }
+}

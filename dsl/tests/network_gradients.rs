@@ -1,0 +1,659 @@
+//! The built-in networks' batched forward and adjoint passes against independent oracles:
+//! the generic per-sample forward pass, num-dual forward mode over every parameter and input,
+//! forward-mode directional derivatives, and central finite differences.
+//!
+//! Every test uses a random cotangent so that every output matters.
+
+use num_dual::{Dual64, DualSVec64};
+use ofm_dsl::network::fallback::vjp_by_forward_mode;
+use ofm_dsl::network::{
+    Activation, Batch, BatchGrads, GraphNet, IoDims, Mlp, Network, ObjectCount, Relation, Sample,
+};
+use proptest::prelude::*;
+use rand::rngs::ChaCha8Rng;
+use rand::{RngExt, SeedableRng};
+
+fn rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed)
+}
+
+fn uniform(rng: &mut ChaCha8Rng, n: usize, a: f64) -> Vec<f64> {
+    (0..n).map(|_| rng.random_range(-a..a)).collect()
+}
+
+/// The network's own initialisation with every parameter (biases included) perturbed, so that
+/// no gradient component is trivially zero.
+fn params_for<N: Network>(net: &N, rng: &mut ChaCha8Rng) -> Vec<f64> {
+    let mut p = net.init(rng);
+    for v in &mut p {
+        *v += rng.random_range(-0.2..0.2);
+    }
+    p
+}
+
+fn throwing_dims() -> IoDims {
+    IoDims {
+        globals: 2,
+        object_features: 0,
+        latent: 2,
+        objects: ObjectCount::Exactly(1),
+        outputs: 2,
+    }
+}
+
+fn stacking_dims() -> IoDims {
+    IoDims {
+        globals: 0,
+        object_features: 6,
+        latent: 3,
+        objects: ObjectCount::Between { min: 2, max: 5 },
+        outputs: 1,
+    }
+}
+
+fn throwing_net(act: Activation) -> Mlp {
+    let mut net = Mlp::new([16, 64]).activation(act).reinject_latents();
+    net.bind(&throwing_dims()).unwrap();
+    net
+}
+
+fn stacking_net(width: usize, rounds: usize, relation: Relation, act: Activation) -> GraphNet {
+    let mut net = GraphNet::above_to_below(width)
+        .rounds(rounds)
+        .relation(relation)
+        .activation(act);
+    net.bind(&stacking_dims()).unwrap();
+    net
+}
+
+/// A batch of `n` samples for `dims`, sample `i` with `counts[i % counts.len()]` objects.
+fn batch_for(dims: &IoDims, n: usize, counts: &[usize], rng: &mut ChaCha8Rng) -> Batch {
+    let mut b = Batch::for_dims(dims);
+    for i in 0..n {
+        let k = counts[i % counts.len()];
+        let g = uniform(rng, dims.globals, 1.5);
+        let o = uniform(rng, k * dims.object_features, 1.5);
+        let l = uniform(rng, k * dims.latent, 1.5);
+        b.push(&g, &o, &l);
+    }
+    b
+}
+
+fn adjoint<N: Network>(net: &N, p: &[f64], b: &Batch, cot: &[f64]) -> BatchGrads {
+    let mut g = BatchGrads::zeros(p.len(), b);
+    net.vjp_batch(p, b, |_, d| d.copy_from_slice(cot), &mut g);
+    g
+}
+
+fn fallback<N: Network>(net: &N, p: &[f64], b: &Batch, cot: &[f64]) -> BatchGrads {
+    let mut g = BatchGrads::zeros(p.len(), b);
+    vjp_by_forward_mode(net, p, b, |_, d| d.copy_from_slice(cot), &mut g);
+    g
+}
+
+/// The oracle: for each sample, forward mode over every parameter and input (8 directions
+/// per pass), contracted with the cotangent. Written independently of the library's fallback.
+fn forward_mode<N: Network>(net: &N, p: &[f64], b: &Batch, cot: &[f64]) -> BatchGrads {
+    type D = DualSVec64<8>;
+    let o = net.io().outputs;
+    let mut g = BatchGrads::zeros(p.len(), b);
+    for i in 0..b.len() {
+        let s = b.sample(i);
+        let blocks = [s.globals.len(), s.objects.len(), s.latents.len()];
+        let all: Vec<f64> = p
+            .iter()
+            .chain(s.globals)
+            .chain(s.objects)
+            .chain(s.latents)
+            .copied()
+            .collect();
+        for start in (0..all.len()).step_by(8) {
+            let vars: Vec<D> = all
+                .iter()
+                .enumerate()
+                .map(|(k, &v)| {
+                    let x = D::from_re(v);
+                    if (start..start + 8).contains(&k) {
+                        x.derivative(k - start)
+                    } else {
+                        x
+                    }
+                })
+                .collect();
+            let (dp, rest) = vars.split_at(p.len());
+            let (dg, rest) = rest.split_at(blocks[0]);
+            let (dobj, dl) = rest.split_at(blocks[1]);
+            let y = net.forward(
+                dp,
+                &Sample {
+                    globals: dg,
+                    objects: dobj,
+                    latents: dl,
+                    n_objects: s.n_objects,
+                },
+            );
+            for k in start..(start + 8).min(all.len()) {
+                let v: f64 = (0..o)
+                    .map(|j| y[j].eps.0.map_or(0.0, |e| e[k - start]) * cot[i * o + j])
+                    .sum();
+                if k < p.len() {
+                    g.params[k] += v;
+                } else {
+                    let k = k - p.len();
+                    let a = b.offsets[i];
+                    if k < blocks[0] {
+                        g.globals[i * blocks[0] + k] = v;
+                    } else if k < blocks[0] + blocks[1] {
+                        g.objects[a * b.object_dim() + k - blocks[0]] = v;
+                    } else {
+                        let lat = b.latent_dim();
+                        g.latents[a * lat + k - blocks[0] - blocks[1]] = v;
+                    }
+                }
+            }
+        }
+    }
+    g
+}
+
+/// `|got − want| ≤ rel · max(|want|, floor)` componentwise, with the floor at 1 % of the
+/// largest |want| so that components which are small through cancellation are judged on the
+/// vector's scale rather than their own.
+fn assert_close(what: &str, got: &[f64], want: &[f64], rel: f64) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let floor = (0.01 * scale).max(1e-300);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= rel * w.abs().max(floor),
+            "{what}[{i}]: got {g}, want {w} (scale {scale})"
+        );
+    }
+}
+
+fn assert_grads_close(what: &str, got: &BatchGrads, want: &BatchGrads, rel: f64) {
+    assert_close(&format!("{what} params"), &got.params, &want.params, rel);
+    assert_close(&format!("{what} globals"), &got.globals, &want.globals, rel);
+    assert_close(&format!("{what} objects"), &got.objects, &want.objects, rel);
+    assert_close(&format!("{what} latents"), &got.latents, &want.latents, rel);
+}
+
+/// `forward_batch` equals the generic per-sample forward pass.
+fn assert_batched_forward<N: Network>(net: &N, p: &[f64], b: &Batch, tol: f64) {
+    let mut out = Vec::new();
+    net.forward_batch(p, b, &mut out);
+    let o = net.io().outputs;
+    assert_eq!(out.len(), b.len() * o);
+    for i in 0..b.len() {
+        let y = net.forward(p, &b.sample(i));
+        for j in 0..o {
+            let (got, want) = (out[i * o + j], y[j]);
+            assert!(
+                (got - want).abs() <= tol * want.abs().max(1.0),
+                "sample {i} output {j}: batched {got}, generic {want}"
+            );
+        }
+    }
+}
+
+/// `Σ cot · forward_batch` — the scalar whose gradient the VJP is.
+fn loss<N: Network>(net: &N, p: &[f64], b: &Batch, cot: &[f64]) -> f64 {
+    let mut out = Vec::new();
+    net.forward_batch(p, b, &mut out);
+    out.iter().zip(cot).map(|(a, c)| a * c).sum()
+}
+
+/// Central differences of [`loss`] with respect to every parameter and input.
+fn finite_differences<N: Network>(
+    net: &N,
+    p: &[f64],
+    b: &Batch,
+    cot: &[f64],
+    h: f64,
+) -> BatchGrads {
+    let mut g = BatchGrads::zeros(p.len(), b);
+    let mut pp = p.to_vec();
+    for k in 0..p.len() {
+        pp[k] = p[k] + h;
+        let up = loss(net, &pp, b, cot);
+        pp[k] = p[k] - h;
+        let down = loss(net, &pp, b, cot);
+        pp[k] = p[k];
+        g.params[k] = (up - down) / (2.0 * h);
+    }
+    let mut bb = b.clone();
+    let fields: [fn(&mut Batch) -> &mut Vec<f64>; 3] =
+        [|b| &mut b.globals, |b| &mut b.objects, |b| &mut b.latents];
+    for (which, field) in fields.iter().enumerate() {
+        for k in 0..field(&mut bb).len() {
+            let x = field(&mut bb)[k];
+            field(&mut bb)[k] = x + h;
+            let up = loss(net, p, &bb, cot);
+            field(&mut bb)[k] = x - h;
+            let down = loss(net, p, &bb, cot);
+            field(&mut bb)[k] = x;
+            let target = match which {
+                0 => &mut g.globals,
+                1 => &mut g.objects,
+                _ => &mut g.latents,
+            };
+            target[k] = (up - down) / (2.0 * h);
+        }
+    }
+    g
+}
+
+/// One forward-mode pass along a random direction `v` over every parameter and input:
+/// `⟨vjp(cot), v⟩` must equal `cot · (J v)`.
+fn directional_check<N: Network>(net: &N, p: &[f64], b: &Batch, cot: &[f64], rng: &mut ChaCha8Rng) {
+    let g = adjoint(net, p, b, cot);
+    let vp = uniform(rng, p.len(), 1.0);
+    let vg = uniform(rng, b.globals.len(), 1.0);
+    let vo = uniform(rng, b.objects.len(), 1.0);
+    let vl = uniform(rng, b.latents.len(), 1.0);
+    let dot = |a: &[f64], c: &[f64]| a.iter().zip(c).map(|(x, y)| x * y).sum::<f64>();
+    let reverse =
+        dot(&g.params, &vp) + dot(&g.globals, &vg) + dot(&g.objects, &vo) + dot(&g.latents, &vl);
+    let dual = |x: &[f64], v: &[f64]| -> Vec<Dual64> {
+        x.iter().zip(v).map(|(&a, &e)| Dual64::new(a, e)).collect()
+    };
+    let pd = dual(p, &vp);
+    let (gd, od, ld) = (
+        dual(&b.globals, &vg),
+        dual(&b.objects, &vo),
+        dual(&b.latents, &vl),
+    );
+    let o = net.io().outputs;
+    let (gdim, odim, ldim) = (b.globals_dim(), b.object_dim(), b.latent_dim());
+    let mut forward = 0.0;
+    // Magnitude of the terms, for a rounding-aware tolerance.
+    let mut magnitude = 0.0;
+    for i in 0..b.len() {
+        let (a, c) = (b.offsets[i], b.offsets[i + 1]);
+        let y = net.forward(
+            &pd,
+            &Sample {
+                globals: &gd[i * gdim..(i + 1) * gdim],
+                objects: &od[a * odim..c * odim],
+                latents: &ld[a * ldim..c * ldim],
+                n_objects: c - a,
+            },
+        );
+        for j in 0..o {
+            forward += y[j].eps * cot[i * o + j];
+            magnitude += (y[j].eps * cot[i * o + j]).abs();
+        }
+    }
+    // Both sides are exact up to rounding; 1e-10 of the terms' total magnitude.
+    assert!(
+        (reverse - forward).abs() <= 1e-10 * magnitude.max(1e-300),
+        "directional derivative: reverse {reverse}, forward {forward}"
+    );
+}
+
+// ---------------------------------------------------------------- throwing MLP
+
+#[test]
+fn throwing_mlp_adjoint_equals_forward_mode_over_all_parameters_and_inputs() {
+    let mut r = rng(11);
+    let net = throwing_net(Activation::Relu);
+    assert_eq!(net.n_params(), 80 + 1216 + 134);
+    let p = params_for(&net, &mut r);
+    let b = batch_for(&throwing_dims(), 6, &[1], &mut r);
+    let cot = uniform(&mut r, 6 * 2, 1.0);
+    let got = adjoint(&net, &p, &b, &cot);
+    // Both are exact; they differ only in summation order: 1e-10 relative.
+    assert_grads_close(
+        "adjoint vs forward mode",
+        &got,
+        &forward_mode(&net, &p, &b, &cot),
+        1e-10,
+    );
+    assert_grads_close(
+        "adjoint vs fallback",
+        &got,
+        &fallback(&net, &p, &b, &cot),
+        1e-10,
+    );
+    directional_check(&net, &p, &b, &cot, &mut r);
+}
+
+#[test]
+fn throwing_mlp_adjoint_equals_finite_differences() {
+    for (seed, act) in [
+        (12, Activation::Relu),
+        (13, Activation::Tanh),
+        (14, Activation::Softplus),
+    ] {
+        let mut r = rng(seed);
+        let net = throwing_net(act);
+        let p = params_for(&net, &mut r);
+        let b = batch_for(&throwing_dims(), 4, &[1], &mut r);
+        let cot = uniform(&mut r, 4 * 2, 1.0);
+        // h = 1e-6: truncation O(h²) ≈ 1e-12, rounding ≈ 1e-16·|L|/h ≈ 1e-9 relative. With
+        // ReLU, a kink within ~1e-6 of a pre-activation would spoil one component; this seed's
+        // ~400 pre-activations are all farther (the test would fail otherwise, deterministically).
+        let fd = finite_differences(&net, &p, &b, &cot, 1e-6);
+        assert_grads_close(
+            &format!("{act:?} vs FD"),
+            &adjoint(&net, &p, &b, &cot),
+            &fd,
+            1e-6,
+        );
+    }
+}
+
+#[test]
+fn throwing_mlp_batched_forward_equals_generic_forward() {
+    let mut r = rng(15);
+    let net = throwing_net(Activation::Relu);
+    let p = params_for(&net, &mut r);
+    let b = batch_for(&throwing_dims(), 160, &[1], &mut r);
+    // Same products summed in another order: ≈ 1e-15 relative; allow 1e-12.
+    assert_batched_forward(&net, &p, &b, 1e-12);
+}
+
+#[test]
+fn every_activation_and_plain_mlp_is_exact() {
+    let acts = [
+        Activation::Identity,
+        Activation::Relu,
+        Activation::Tanh,
+        Activation::Softplus,
+        Activation::Sigmoid,
+    ];
+    let dims = IoDims {
+        globals: 1,
+        object_features: 2,
+        latent: 2,
+        objects: ObjectCount::Exactly(2),
+        outputs: 3,
+    };
+    for (i, act) in acts.into_iter().enumerate() {
+        for reinject in [false, true] {
+            let mut r = rng(20 + i as u64);
+            let mut net = Mlp::new([5, 4]).activation(act);
+            if reinject {
+                net = net.reinject_latents();
+            }
+            net.bind(&dims).unwrap();
+            let p = params_for(&net, &mut r);
+            let b = batch_for(&dims, 5, &[2], &mut r);
+            let cot = uniform(&mut r, 5 * 3, 1.0);
+            let got = adjoint(&net, &p, &b, &cot);
+            let what = format!("{act:?} reinject={reinject}");
+            assert_grads_close(&what, &got, &forward_mode(&net, &p, &b, &cot), 1e-10);
+            if act != Activation::Relu {
+                let fd = finite_differences(&net, &p, &b, &cot, 1e-6);
+                assert_grads_close(&format!("{what} FD"), &got, &fd, 1e-6);
+            }
+            assert_batched_forward(&net, &p, &b, 1e-12);
+        }
+    }
+}
+
+#[test]
+fn cotangent_sees_the_outputs_and_may_reenter_the_network() {
+    let mut r = rng(16);
+    let net = throwing_net(Activation::Relu);
+    let p = params_for(&net, &mut r);
+    let b = batch_for(&throwing_dims(), 7, &[1], &mut r);
+    let mut want = Vec::new();
+    net.forward_batch(&p, &b, &mut want);
+    let mut g = BatchGrads::zeros(p.len(), &b);
+    let mut seen = Vec::new();
+    net.vjp_batch(
+        &p,
+        &b,
+        |out, d| {
+            seen = out.to_vec();
+            // Re-entering the network from the callback must not disturb the pass.
+            let mut again = Vec::new();
+            net.forward_batch(&p, &b, &mut again);
+            d.copy_from_slice(&again);
+        },
+        &mut g,
+    );
+    assert_eq!(seen, want);
+    assert_grads_close("re-entrant", &g, &adjoint(&net, &p, &b, &want), 0.0);
+}
+
+#[test]
+fn params_accumulate_and_inputs_are_overwritten() {
+    let mut r = rng(17);
+    let net = throwing_net(Activation::Relu);
+    let p = params_for(&net, &mut r);
+    let b = batch_for(&throwing_dims(), 3, &[1], &mut r);
+    let cot = uniform(&mut r, 6, 1.0);
+    let once = adjoint(&net, &p, &b, &cot);
+    let mut g = once.clone();
+    g.latents.iter_mut().for_each(|v| *v = 99.0);
+    net.vjp_batch(&p, &b, |_, d| d.copy_from_slice(&cot), &mut g);
+    let doubled: Vec<f64> = once.params.iter().map(|v| 2.0 * v).collect();
+    assert_close("accumulated params", &g.params, &doubled, 1e-14);
+    assert_eq!(g.latents, once.latents);
+}
+
+// ---------------------------------------------------------------- stacking graph network
+
+#[test]
+fn stacking_graph_adjoint_equals_forward_mode_for_every_relation_and_two_rounds() {
+    let configs = [
+        (1, Relation::AboveToBelow),
+        (2, Relation::AboveToBelow),
+        (1, Relation::BelowToAbove),
+        (2, Relation::AllPairs),
+    ];
+    for (c, (rounds, relation)) in configs.into_iter().enumerate() {
+        let mut r = rng(30 + c as u64);
+        let net = stacking_net(12, rounds, relation, Activation::Relu);
+        let p = params_for(&net, &mut r);
+        // Towers of 2..=5 blocks.
+        let b = batch_for(&stacking_dims(), 4, &[2, 3, 4, 5], &mut r);
+        let cot = uniform(&mut r, 4, 1.0);
+        let got = adjoint(&net, &p, &b, &cot);
+        let what = format!("rounds={rounds} {relation:?}");
+        assert_grads_close(&what, &got, &forward_mode(&net, &p, &b, &cot), 1e-10);
+        assert_grads_close(
+            &format!("{what} fallback"),
+            &got,
+            &fallback(&net, &p, &b, &cot),
+            1e-10,
+        );
+        assert_batched_forward(&net, &p, &b, 1e-12);
+    }
+}
+
+#[test]
+fn stacking_graph_full_width_directional_derivatives() {
+    // The paper's network (width 64, 3 message layers) is too large for a per-parameter
+    // oracle in a fast test; one forward-mode pass along a random direction over all ~18k
+    // parameters and every input checks the whole adjoint at once.
+    for (seed, rounds) in [(40, 1), (41, 2)] {
+        let mut r = rng(seed);
+        let net = stacking_net(64, rounds, Relation::AboveToBelow, Activation::Relu);
+        let p = params_for(&net, &mut r);
+        let b = batch_for(&stacking_dims(), 8, &[2, 3, 4, 5], &mut r);
+        let cot = uniform(&mut r, 8, 1.0);
+        directional_check(&net, &p, &b, &cot, &mut r);
+        assert_batched_forward(&net, &p, &b, 1e-12);
+    }
+}
+
+#[test]
+fn stacking_graph_adjoint_equals_finite_differences() {
+    for (seed, act, relation) in [
+        (50, Activation::Tanh, Relation::AboveToBelow),
+        (51, Activation::Softplus, Relation::AllPairs),
+        (52, Activation::Relu, Relation::AboveToBelow),
+    ] {
+        let mut r = rng(seed);
+        let net = stacking_net(6, 2, relation, act);
+        let p = params_for(&net, &mut r);
+        let b = batch_for(&stacking_dims(), 3, &[2, 5, 3], &mut r);
+        let cot = uniform(&mut r, 3, 1.0);
+        // As for the MLP: h = 1e-6 gives ≈ 1e-9 relative error; this ReLU seed has no
+        // pre-activation near a kink.
+        let fd = finite_differences(&net, &p, &b, &cot, 1e-6);
+        assert_grads_close(
+            &format!("{act:?} FD"),
+            &adjoint(&net, &p, &b, &cot),
+            &fd,
+            1e-6,
+        );
+    }
+}
+
+#[test]
+fn graph_with_globals_single_objects_and_no_rounds() {
+    let dims = IoDims {
+        globals: 2,
+        object_features: 1,
+        latent: 2,
+        objects: ObjectCount::Between { min: 1, max: 4 },
+        outputs: 2,
+    };
+    for rounds in [0, 1, 2] {
+        let mut r = rng(60 + rounds as u64);
+        let mut net = GraphNet::new(5).rounds(rounds).relation(Relation::AllPairs);
+        net.bind(&dims).unwrap();
+        let p = params_for(&net, &mut r);
+        // Single-object samples have no edges: their message sums are zero.
+        let b = batch_for(&dims, 5, &[1, 3, 1, 4, 2], &mut r);
+        let cot = uniform(&mut r, 10, 1.0);
+        let got = adjoint(&net, &p, &b, &cot);
+        assert_grads_close(
+            &format!("rounds={rounds}"),
+            &got,
+            &forward_mode(&net, &p, &b, &cot),
+            1e-10,
+        );
+        assert_batched_forward(&net, &p, &b, 1e-12);
+        // A batch without a single edge.
+        let b = batch_for(&dims, 3, &[1], &mut r);
+        let cot = uniform(&mut r, 6, 1.0);
+        let got = adjoint(&net, &p, &b, &cot);
+        assert_grads_close("no edges", &got, &forward_mode(&net, &p, &b, &cot), 1e-10);
+        assert_batched_forward(&net, &p, &b, 1e-12);
+    }
+}
+
+#[test]
+fn unbound_networks_do_not_panic_outside_debug_checks() {
+    // Binding happens in the model builder; before it, sizes are zero and initialisation is
+    // still well defined (layers with no inputs get zero weights).
+    let mlp = Mlp::new([16, 64]).reinject_latents();
+    assert_eq!(mlp.io().outputs, 0);
+    assert_eq!(mlp.init(&mut rng(2)).len(), mlp.n_params());
+    let g = GraphNet::above_to_below(8);
+    assert_eq!(
+        g.io().objects,
+        ObjectCount::Between {
+            min: 1,
+            max: usize::MAX
+        }
+    );
+    assert_eq!(g.init(&mut rng(3)).len(), g.n_params());
+}
+
+// ---------------------------------------------------------------- property tests
+
+fn activation() -> impl Strategy<Value = Activation> {
+    prop_oneof![
+        Just(Activation::Identity),
+        Just(Activation::Relu),
+        Just(Activation::Tanh),
+        Just(Activation::Softplus),
+        Just(Activation::Sigmoid),
+    ]
+}
+
+fn relation() -> impl Strategy<Value = Relation> {
+    prop_oneof![
+        Just(Relation::AboveToBelow),
+        Just(Relation::BelowToAbove),
+        Just(Relation::AllPairs),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
+
+    #[test]
+    fn mlp_adjoint_equals_fallback_on_random_shapes(
+        globals in 0usize..3, features in 0usize..3, latent in 1usize..3, k in 1usize..3,
+        hidden in prop::collection::vec(1usize..7, 0..3), outputs in 1usize..4,
+        act in activation(), reinject in any::<bool>(), n in 1usize..5, seed in any::<u64>(),
+    ) {
+        let dims = IoDims { globals, object_features: features, latent,
+                            objects: ObjectCount::Exactly(k), outputs };
+        let mut net = Mlp::new(hidden).activation(act);
+        if reinject { net = net.reinject_latents(); }
+        net.bind(&dims).unwrap();
+        let mut r = rng(seed);
+        let p = params_for(&net, &mut r);
+        let b = batch_for(&dims, n, &[k], &mut r);
+        let cot = uniform(&mut r, n * outputs, 1.0);
+        let got = adjoint(&net, &p, &b, &cot);
+        assert_grads_close("mlp", &got, &fallback(&net, &p, &b, &cot), 1e-10);
+        assert_batched_forward(&net, &p, &b, 1e-12);
+    }
+
+    #[test]
+    fn graph_adjoint_equals_fallback_on_random_shapes(
+        globals in 0usize..2, features in 0usize..3, latent in 1usize..3,
+        message in prop::collection::vec(1usize..5, 1..3), update in prop::collection::vec(1usize..5, 1..3),
+        readout in prop::collection::vec(1usize..5, 0..2), rounds in 0usize..3, outputs in 1usize..3,
+        act in activation(), rel in relation(),
+        counts in prop::collection::vec(1usize..5, 1..4), seed in any::<u64>(),
+    ) {
+        let dims = IoDims { globals, object_features: features, latent,
+                            objects: ObjectCount::Between { min: 1, max: 4 }, outputs };
+        let mut net = GraphNet::new(4).message_widths(message).update_widths(update)
+            .readout_widths(readout).rounds(rounds).activation(act).relation(rel);
+        net.bind(&dims).unwrap();
+        let mut r = rng(seed);
+        let p = params_for(&net, &mut r);
+        let b = batch_for(&dims, counts.len(), &counts, &mut r);
+        let cot = uniform(&mut r, counts.len() * outputs, 1.0);
+        let got = adjoint(&net, &p, &b, &cot);
+        assert_grads_close("graph", &got, &fallback(&net, &p, &b, &cot), 1e-10);
+        assert_batched_forward(&net, &p, &b, 1e-12);
+    }
+}
+
+// ---------------------------------------------------------------- binding
+
+#[test]
+fn binding_checks_dimensions() {
+    let mut mlp = Mlp::new([3, 0]);
+    assert!(mlp.bind(&throwing_dims()).is_err());
+    let mut mlp = Mlp::new([3]);
+    assert_eq!(mlp.io().outputs, 0);
+    assert!(
+        mlp.bind(&stacking_dims()).is_err(),
+        "an MLP needs a fixed object count"
+    );
+    mlp.bind(&throwing_dims()).unwrap();
+    assert_eq!(mlp.io(), throwing_dims());
+    // Re-binding to its own dims (as after deserialising) succeeds.
+    let own = mlp.io();
+    mlp.bind(&own).unwrap();
+    let mut g = GraphNet::above_to_below(8);
+    let mut zero = stacking_dims();
+    zero.objects = ObjectCount::Between { min: 0, max: 3 };
+    assert!(
+        g.bind(&zero).is_err(),
+        "towers of zero blocks are not admissible"
+    );
+    g.bind(&stacking_dims()).unwrap();
+    assert_eq!(g.io(), stacking_dims());
+    assert!(
+        GraphNet::new(8)
+            .message_widths([])
+            .bind(&stacking_dims())
+            .is_err()
+    );
+    assert_eq!(g.layout().len(), g.n_params());
+    assert_eq!(g.init(&mut rng(1)).len(), g.n_params());
+}

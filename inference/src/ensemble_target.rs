@@ -1,0 +1,262 @@
+//! The posterior of a *new* object's latent under a trained, frozen ensemble:
+//! p(z) Π_t p(y_t | X_t, a_t, z, D) with the ensemble marginalised,
+//! p(y_t | …, z) = (1/M) Σ_m p(y_t | X_t, a_t, z, θ_m).
+//!
+//! Other objects in a transition (e.g. the training block under a new block) are held at their
+//! posterior means. Batched forms run one network pass per member over all (particle,
+//! observation) pairs; the gradient for MALA comes from the adjoint pass.
+
+use crate::target::LatentTarget;
+use ofm_dsl::model::{DataError, Model, Transition};
+use ofm_dsl::network::{Batch, BatchGrads, Network, Sample};
+use ofm_dsl::outcome::Likelihood;
+use ofm_dsl::scalar::{Scalar, log_sum_exp, log_sum_exp_generic};
+use std::ops::Range;
+
+/// One observation in network units, with the slots the new object occupies.
+#[derive(Clone, Debug)]
+struct Observation {
+    globals: Vec<f64>,
+    features: Vec<f64>,
+    /// Latents of every object; the new object's slots are overwritten per particle.
+    latents: Vec<f64>,
+    /// Object positions (within the transition) that are the new object.
+    slots: Vec<usize>,
+    /// Objects in the transition.
+    n_objects: usize,
+    /// Outcome in network units.
+    y: f64,
+}
+
+/// The ensemble-marginal posterior target of one new object.
+#[derive(Clone, Debug)]
+pub struct EnsembleTarget<'a, N, L> {
+    model: &'a Model<N, L>,
+    obs: Vec<Observation>,
+    log_jacobian: f64,
+}
+
+impl<'a, N: Network, L: Likelihood> EnsembleTarget<'a, N, L> {
+    /// The target for the object with id `new_object` given its transitions `data` (other ids
+    /// must be training objects with posteriors in the model).
+    pub fn new(
+        model: &'a Model<N, L>,
+        data: &[Transition],
+        new_object: usize,
+    ) -> Result<Self, DataError> {
+        let mut t = EnsembleTarget {
+            model,
+            obs: Vec::with_capacity(data.len()),
+            log_jacobian: if model.outcome().is_continuous() {
+                model.normalisation().log_outcome_scale()
+            } else {
+                0.0
+            },
+        };
+        for tr in data {
+            t.push(tr, new_object)?;
+        }
+        Ok(t)
+    }
+
+    /// Adds one more observation (the adaptation loop's newest datum).
+    pub fn push(&mut self, tr: &Transition, new_object: usize) -> Result<(), DataError> {
+        let index = self.obs.len();
+        let known = self.model.posteriors().len().max(new_object + 1);
+        self.model.check_transition(index, tr, Some(known))?;
+        if let Some(&id) = tr
+            .objects
+            .iter()
+            .find(|&&id| id != new_object && id >= self.model.posteriors().len())
+        {
+            return Err(DataError::UnknownObject {
+                index,
+                id,
+                known: self.model.posteriors().len(),
+            });
+        }
+        let d = self.model.latent_dim();
+        let norm = self.model.normalisation();
+        let mut globals = Vec::new();
+        norm.globals.apply_rows(&tr.globals, &mut globals);
+        let mut features = Vec::new();
+        norm.objects.apply_rows(&tr.object_features, &mut features);
+        let mut latents = Vec::with_capacity(tr.objects.len() * d);
+        let mut slots = Vec::new();
+        for (slot, &id) in tr.objects.iter().enumerate() {
+            if id == new_object {
+                slots.push(slot);
+                latents.extend(std::iter::repeat_n(0.0, d));
+            } else {
+                latents.extend_from_slice(self.model.posteriors()[id].mean());
+            }
+        }
+        self.obs.push(Observation {
+            globals,
+            features,
+            latents,
+            slots,
+            n_objects: tr.objects.len(),
+            y: self.model.outcome_to_model(tr.outcome),
+        });
+        Ok(())
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Model<N, L> {
+        self.model
+    }
+
+    fn push_row(&self, batch: &mut Batch, o: &Observation, z: &[f64], scratch: &mut Vec<f64>) {
+        let d = z.len();
+        scratch.clear();
+        scratch.extend_from_slice(&o.latents);
+        for &s in &o.slots {
+            scratch[s * d..(s + 1) * d].copy_from_slice(z);
+        }
+        batch.push_objects(&o.globals, &o.features, scratch, o.n_objects);
+    }
+}
+
+impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
+    fn dim(&self) -> usize {
+        self.model.latent_dim()
+    }
+
+    fn n_observations(&self) -> usize {
+        self.obs.len()
+    }
+
+    fn log_prior<D: Scalar>(&self, z: &[D]) -> D {
+        self.model.prior().log_density(z)
+    }
+
+    fn log_likelihood<D: Scalar>(&self, z: &[D], t: usize) -> D {
+        let o = &self.obs[t];
+        let d = z.len();
+        let mut latents: Vec<D> = o.latents.iter().map(|&v| D::from(v)).collect();
+        for &s in &o.slots {
+            latents[s * d..(s + 1) * d].copy_from_slice(z);
+        }
+        let globals: Vec<D> = o.globals.iter().map(|&v| D::from(v)).collect();
+        let features: Vec<D> = o.features.iter().map(|&v| D::from(v)).collect();
+        let sample = Sample {
+            globals: &globals,
+            objects: &features,
+            latents: &latents,
+            n_objects: o.n_objects,
+        };
+        let m = self.model.n_members();
+        let lps: Vec<D> = (0..m)
+            .map(|k| {
+                let params: Vec<D> = self
+                    .model
+                    .member_params(k)
+                    .iter()
+                    .map(|&v| D::from(v))
+                    .collect();
+                let out = self.model.net().forward(&params, &sample);
+                self.model.outcome().log_likelihood(&out, o.y)
+            })
+            .collect();
+        log_sum_exp_generic(&lps) - (m as f64).ln() - self.log_jacobian
+    }
+
+    fn log_likelihood_batch(&self, particles: &[f64], range: Range<usize>, out: &mut [f64]) {
+        let d = self.dim();
+        let n_p = out.len();
+        out.iter_mut().for_each(|o| *o = 0.0);
+        let n_t = range.len();
+        if n_t == 0 {
+            return;
+        }
+        let net = self.model.net();
+        let n_out = net.io().outputs;
+        let mut batch = Batch::for_dims(&net.io());
+        let mut scratch = Vec::new();
+        for p in 0..n_p {
+            let z = &particles[p * d..(p + 1) * d];
+            for t in range.clone() {
+                self.push_row(&mut batch, &self.obs[t], z, &mut scratch);
+            }
+        }
+        let m = self.model.n_members();
+        let mut lp = vec![0.0; m * n_p * n_t]; // [row][member]
+        let mut outputs = Vec::new();
+        for k in 0..m {
+            net.forward_batch(self.model.member_params(k), &batch, &mut outputs);
+            for (r, o) in outputs.chunks_exact(n_out).enumerate() {
+                let t = range.start + r % n_t;
+                lp[r * m + k] = self.model.outcome().log_likelihood::<f64>(o, self.obs[t].y);
+            }
+        }
+        let log_m = (m as f64).ln();
+        for (r, row) in lp.chunks_exact(m).enumerate() {
+            out[r / n_t] += log_sum_exp(row) - log_m - self.log_jacobian;
+        }
+    }
+
+    fn log_posterior_and_grad(&self, z: &[f64], n: usize) -> (f64, Vec<f64>) {
+        let d = self.dim();
+        let (lprior, gprior) = crate::target::log_prior_and_grad(self, z);
+        let mut grad = gprior;
+        if n == 0 {
+            return (lprior, grad);
+        }
+        let net = self.model.net();
+        let n_out = net.io().outputs;
+        let mut batch = Batch::for_dims(&net.io());
+        let mut scratch = Vec::new();
+        for t in 0..n {
+            self.push_row(&mut batch, &self.obs[t], z, &mut scratch);
+        }
+        let m = self.model.n_members();
+        // Per member: log p_{m,t} and ∂ log p_{m,t}/∂(latent rows) from one adjoint pass.
+        let mut lp = vec![0.0; m * n];
+        let mut dz = vec![vec![0.0; batch.latents.len()]; m];
+        let mut grads = BatchGrads::zeros(net.n_params(), &batch);
+        let mut g = vec![0.0; n_out];
+        for k in 0..m {
+            grads.reset(net.n_params(), &batch);
+            net.vjp_batch(
+                self.model.member_params(k),
+                &batch,
+                |out, d_out| {
+                    for (t, (o, dd)) in out
+                        .chunks_exact(n_out)
+                        .zip(d_out.chunks_exact_mut(n_out))
+                        .enumerate()
+                    {
+                        lp[k * n + t] =
+                            self.model
+                                .outcome()
+                                .log_likelihood_and_grad(o, self.obs[t].y, &mut g);
+                        dd.copy_from_slice(&g);
+                    }
+                },
+                &mut grads,
+            );
+            dz[k].copy_from_slice(&grads.latents);
+        }
+        let log_m = (m as f64).ln();
+        let mut value = lprior;
+        let mut row_start = 0; // object-row offset of observation t in the batch
+        for t in 0..n {
+            let col: Vec<f64> = (0..m).map(|k| lp[k * n + t]).collect();
+            let lse = log_sum_exp(&col);
+            value += lse - log_m - self.log_jacobian;
+            let n_obj = self.obs[t].n_objects;
+            for k in 0..m {
+                let w = (col[k] - lse).exp();
+                for &s in &self.obs[t].slots {
+                    let base = (row_start + s) * d;
+                    for j in 0..d {
+                        grad[j] += w * dz[k][base + j];
+                    }
+                }
+            }
+            row_start += n_obj;
+        }
+        (value, grad)
+    }
+}

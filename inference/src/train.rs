@@ -1,0 +1,760 @@
+//! The training phase (paper Algorithm 1): deep-ensemble maximum likelihood for θ and
+//! mean-field Gaussian VI for every object's q(z⁽ᵏ⁾), with the correct minibatch ELBO.
+//!
+//! For member m with its own minibatch B_m and S reparameterised samples z = μ + σ ⊙ ε:
+//!
+//! * L_θm = (N/|B_m|) Σ_{t∈B_m} (1/S) Σ_s −log p(y_t | X_t, a_t, z_s, θ_m)
+//! * L_z  = (1/M) Σ_m (N/|B_m|) Σ_{t∈B_m} (1/S) Σ_s −log p(y_t | …, z_s, θ_m) + KL(q(Z) ‖ p(Z))
+//!
+//! KL is analytic and *not* divided by the batch size. Network gradients come from the
+//! adjoint pass ([`Network::vjp_batch`]); its input cotangents give ∂L/∂z, which the
+//! reparameterisation maps to (μ, log σ); the KL gradient is taken by num-dual forward mode on
+//! the generic [`kl_diag_normal`]. Each member draws its own data order and noise from its own
+//! RNG stream, so results are bit-identical for any thread count.
+//!
+//! The same engine with θ frozen and only one trainable object is VI adaptation
+//! ([`TrainEngine::adaptation`]).
+
+use crate::engine::{Engine, StepError, Telemetry};
+use crate::optim::{Adam, AdamState, Optimizer, first_non_finite};
+use crate::rng::EngineRng;
+use ofm_dsl::distributions::{DiagNormal, kl_diag_normal};
+use ofm_dsl::model::{DataError, Model, Transition};
+use ofm_dsl::network::{Batch, BatchGrads, Network};
+use ofm_dsl::outcome::Likelihood;
+use ofm_dsl::scalar::{Dual64, log_sum_exp};
+use rand::RngExt;
+use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// How θ and q(Z) are updated within a step.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    /// One pass computes both gradients at the current (θ, q); both are updated (the paper:
+    /// "stochastic gradient ascent to optimize the joint ELBO directly").
+    #[default]
+    Joint,
+    /// θ is updated first; q's gradient is then computed with the updated θ on the same
+    /// minibatches (Algorithm 1's block-coordinate form). Costs two passes.
+    BlockCoordinate,
+}
+
+/// Training settings. Defaults are the paper's throwing settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Minibatch size per member (default 16).
+    pub batch_size: usize,
+    /// Reparameterised latent samples per datum S (default 10).
+    pub latent_samples: usize,
+    /// Update schedule (default joint).
+    pub schedule: Schedule,
+    /// Optimiser for each member's θ (default Adam, lr 1e-3).
+    pub theta_optimizer: Adam,
+    /// Optimiser for q(Z) (default Adam, lr 1e-2).
+    pub latent_optimizer: Adam,
+    /// Whether θ is trained (false: θ frozen, VI over q only).
+    pub train_theta: bool,
+    /// Initial posterior scale of untrained objects (default 0.3 × prior scale).
+    pub init_latent_scale: f64,
+    /// Latent samples per datum for the validation predictive (default 8).
+    pub validation_samples: usize,
+    /// Seed of the run (data orders, noise).
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            batch_size: 16,
+            latent_samples: 10,
+            schedule: Schedule::Joint,
+            theta_optimizer: Adam::with_lr(1e-3).expect("valid lr"),
+            latent_optimizer: Adam::with_lr(1e-2).expect("valid lr"),
+            train_theta: true,
+            init_latent_scale: 0.3,
+            validation_samples: 8,
+            seed: 0,
+        }
+    }
+}
+
+/// Why a training engine could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A transition does not fit the model.
+    #[error("training data: {0}")]
+    Data(#[from] DataError),
+    /// A validation transition does not fit the model.
+    #[error("validation data: {0}")]
+    ValidationData(DataError),
+    /// No training data.
+    #[error("no training data")]
+    Empty,
+    /// A setting is invalid.
+    #[error("invalid setting {name}: {reason}")]
+    Config {
+        /// Setting.
+        name: &'static str,
+        /// Why.
+        reason: String,
+    },
+    /// A state does not fit the engine (e.g. a checkpoint from another run).
+    #[error("state does not fit the engine: {0}")]
+    State(String),
+}
+
+/// Transitions in network units, flattened for fast batch assembly.
+#[derive(Clone, Debug, Default)]
+pub struct Prepared {
+    offsets: Vec<usize>,
+    objects: Vec<usize>,
+    globals: Vec<f64>,
+    object_features: Vec<f64>,
+    outcomes: Vec<f64>,
+    g: usize,
+    f: usize,
+}
+
+impl Prepared {
+    /// Validates and normalises `data` for `model`; object ids must be `< n_objects`.
+    pub fn new<N: Network, L: Likelihood>(
+        model: &Model<N, L>,
+        data: &[Transition],
+        n_objects: usize,
+    ) -> Result<Self, DataError> {
+        let io = model.io();
+        let mut p = Prepared {
+            offsets: vec![0],
+            g: io.globals,
+            f: io.object_features,
+            ..Default::default()
+        };
+        let norm = model.normalisation();
+        for (i, t) in data.iter().enumerate() {
+            model.check_transition(i, t, Some(n_objects))?;
+            p.objects.extend_from_slice(&t.objects);
+            p.offsets.push(p.objects.len());
+            norm.globals.apply_rows(&t.globals, &mut p.globals);
+            norm.objects
+                .apply_rows(&t.object_features, &mut p.object_features);
+            p.outcomes.push(model.outcome_to_model(t.outcome));
+        }
+        Ok(p)
+    }
+    /// Number of transitions.
+    pub fn len(&self) -> usize {
+        self.outcomes.len()
+    }
+    /// Whether empty.
+    pub fn is_empty(&self) -> bool {
+        self.outcomes.is_empty()
+    }
+    fn objects_of(&self, t: usize) -> &[usize] {
+        &self.objects[self.offsets[t]..self.offsets[t + 1]]
+    }
+    fn globals_of(&self, t: usize) -> &[f64] {
+        &self.globals[t * self.g..(t + 1) * self.g]
+    }
+    fn features_of(&self, t: usize) -> &[f64] {
+        &self.object_features[self.offsets[t] * self.f..self.offsets[t + 1] * self.f]
+    }
+}
+
+/// One member's data loader: its own permutation of the data and its own RNG stream.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Loader {
+    order: Vec<usize>,
+    cursor: usize,
+    /// Completed passes over the data.
+    pub epoch: usize,
+    rng: EngineRng,
+}
+
+impl Loader {
+    fn new(n: usize, rng: EngineRng) -> Self {
+        let mut l = Loader {
+            order: (0..n).collect(),
+            cursor: n,
+            epoch: 0,
+            rng,
+        };
+        l.reshuffle();
+        l.epoch = 0;
+        l
+    }
+    fn reshuffle(&mut self) {
+        // Fisher–Yates with the loader's own stream.
+        for i in (1..self.order.len()).rev() {
+            let j = self.rng.random_range(0..=i);
+            self.order.swap(i, j);
+        }
+        self.cursor = 0;
+        self.epoch += 1;
+    }
+    fn next_batch(&mut self, size: usize, out: &mut Vec<usize>) {
+        out.clear();
+        while out.len() < size {
+            if self.cursor == self.order.len() {
+                self.reshuffle();
+            }
+            out.push(self.order[self.cursor]);
+            self.cursor += 1;
+        }
+    }
+}
+
+/// Everything a training run changes: checkpointable.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Each member's parameters θ_m.
+    pub members: Vec<Vec<f64>>,
+    /// q means, row-major `objects × latent_dim`.
+    pub q_mean: Vec<f64>,
+    /// q log standard deviations, same layout.
+    pub q_log_std: Vec<f64>,
+    /// Each member's optimiser state.
+    pub theta_opt: Vec<AdamState>,
+    /// q's optimiser state over `[q_mean, q_log_std]`.
+    pub q_opt: AdamState,
+    /// Each member's data loader.
+    pub loaders: Vec<Loader>,
+    /// Steps taken.
+    pub step: usize,
+}
+
+impl TrainState {
+    /// Object `k`'s posterior q(z_k).
+    pub fn posterior(&self, k: usize, dim: usize) -> DiagNormal {
+        let r = k * dim..(k + 1) * dim;
+        DiagNormal::new(
+            self.q_mean[r.clone()].to_vec(),
+            self.q_log_std[r].iter().map(|s| s.exp()).collect(),
+        )
+        .expect("engine keeps q finite")
+    }
+
+    /// Sets object `k`'s q (a warm start); `q` must have the engine's latent dimension.
+    pub fn set_posterior(&mut self, k: usize, q: &DiagNormal) {
+        let d = q.dim();
+        self.q_mean[k * d..(k + 1) * d].copy_from_slice(q.mean());
+        for (dst, s) in self.q_log_std[k * d..(k + 1) * d].iter_mut().zip(q.std()) {
+            *dst = s.ln();
+        }
+    }
+}
+
+/// What one training step reports.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainRecord {
+    /// Mean over members of L_θm.
+    pub loss_theta: f64,
+    /// L_z: the members' mean expected NLL estimate plus KL.
+    pub loss_z: f64,
+    /// KL(q(Z) ‖ p(Z)) over trainable objects.
+    pub kl: f64,
+    /// Epochs completed by member 0's loader.
+    pub epoch: usize,
+}
+
+impl Telemetry for TrainRecord {
+    fn fields(&self) -> Vec<(&'static str, f64)> {
+        vec![
+            ("loss_theta", self.loss_theta),
+            ("loss_z", self.loss_z),
+            ("kl", self.kl),
+            ("epoch", self.epoch as f64),
+        ]
+    }
+}
+
+/// One member's pass over its minibatch.
+struct MemberPass {
+    loss: f64,
+    theta_grad: Vec<f64>,
+    /// ∂(member's expected NLL)/∂μ, objects × L.
+    d_mean: Vec<f64>,
+    /// ∂/∂log σ, objects × L.
+    d_log_std: Vec<f64>,
+}
+
+/// The training-phase engine over a model, its data and its objects.
+#[derive(Debug)]
+pub struct TrainEngine<'a, N, L> {
+    model: &'a Model<N, L>,
+    data: Prepared,
+    validation: Option<Prepared>,
+    n_objects: usize,
+    trainable: Vec<bool>,
+    config: TrainConfig,
+}
+
+impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
+    /// Trains θ and q(z_k) for objects `0..n_objects` on `data`.
+    pub fn new(
+        model: &'a Model<N, L>,
+        data: &[Transition],
+        n_objects: usize,
+        config: TrainConfig,
+    ) -> Result<Self, TrainError> {
+        Self::with_trainable(model, data, vec![true; n_objects], config)
+    }
+
+    /// θ frozen; only object `new_object` has a trainable q, every other object keeps the
+    /// model's posterior (so its latent is marginalised over q, not fixed). Full-batch by
+    /// default: set `config.batch_size` to the data size or leave it larger.
+    pub fn adaptation(
+        model: &'a Model<N, L>,
+        data: &[Transition],
+        new_object: usize,
+        mut config: TrainConfig,
+    ) -> Result<Self, TrainError> {
+        config.train_theta = false;
+        let n_objects = model.posteriors().len().max(new_object + 1);
+        let mut trainable = vec![false; n_objects];
+        trainable[new_object] = true;
+        Self::with_trainable(model, data, trainable, config)
+    }
+
+    fn with_trainable(
+        model: &'a Model<N, L>,
+        data: &[Transition],
+        trainable: Vec<bool>,
+        config: TrainConfig,
+    ) -> Result<Self, TrainError> {
+        if data.is_empty() {
+            return Err(TrainError::Empty);
+        }
+        if config.batch_size == 0 {
+            return Err(TrainError::Config {
+                name: "batch_size",
+                reason: "must be at least 1".into(),
+            });
+        }
+        if config.latent_samples == 0 {
+            return Err(TrainError::Config {
+                name: "latent_samples",
+                reason: "must be at least 1".into(),
+            });
+        }
+        if !(config.init_latent_scale > 0.0 && config.init_latent_scale.is_finite()) {
+            return Err(TrainError::Config {
+                name: "init_latent_scale",
+                reason: format!("{} is not positive and finite", config.init_latent_scale),
+            });
+        }
+        let n_objects = trainable.len();
+        let data = Prepared::new(model, data, n_objects)?;
+        Ok(TrainEngine {
+            model,
+            data,
+            validation: None,
+            n_objects,
+            trainable,
+            config,
+        })
+    }
+
+    /// Held-out transitions (of the same objects) for early stopping on the negative mean
+    /// log predictive density.
+    pub fn with_validation(mut self, data: &[Transition]) -> Result<Self, TrainError> {
+        self.validation = Some(
+            Prepared::new(self.model, data, self.n_objects).map_err(TrainError::ValidationData)?,
+        );
+        Ok(self)
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// A fresh state, warm-started from the model: its member weights, and the model's
+    /// posteriors for the objects it has (others start at the prior mean with
+    /// `init_latent_scale` × prior scale).
+    pub fn init_state(&self) -> TrainState {
+        let d = self.model.latent_dim();
+        let prior = self.model.prior();
+        let mut q_mean = Vec::with_capacity(self.n_objects * d);
+        let mut q_log_std = Vec::with_capacity(self.n_objects * d);
+        for k in 0..self.n_objects {
+            match self.model.posteriors().get(k) {
+                Some(q) => {
+                    q_mean.extend_from_slice(q.mean());
+                    q_log_std.extend(q.std().iter().map(|s| s.ln()));
+                }
+                None => {
+                    q_mean.extend_from_slice(prior.mean());
+                    q_log_std.extend(
+                        prior
+                            .std()
+                            .iter()
+                            .map(|s| (s * self.config.init_latent_scale).ln()),
+                    );
+                }
+            }
+        }
+        let members: Vec<Vec<f64>> = (0..self.model.n_members())
+            .map(|m| self.model.member_params(m).to_vec())
+            .collect();
+        let n = self.data.len();
+        TrainState {
+            theta_opt: members
+                .iter()
+                .map(|p| self.config.theta_optimizer.init_state(p.len()))
+                .collect(),
+            q_opt: self.config.latent_optimizer.init_state(2 * q_mean.len()),
+            loaders: (0..members.len())
+                .map(|m| Loader::new(n, EngineRng::stream(self.config.seed, m as u64)))
+                .collect(),
+            members,
+            q_mean,
+            q_log_std,
+            step: 0,
+        }
+    }
+
+    /// Checks that a state (e.g. from a checkpoint) fits this engine.
+    pub fn check_state(&self, s: &TrainState) -> Result<(), TrainError> {
+        let m = self.model.n_members();
+        let p = self.model.net().n_params();
+        let q = self.n_objects * self.model.latent_dim();
+        let ok = s.members.len() == m
+            && s.members.iter().all(|v| v.len() == p)
+            && s.theta_opt.len() == m
+            && s.loaders.len() == m
+            && s.loaders.iter().all(|l| l.order.len() == self.data.len())
+            && s.q_mean.len() == q
+            && s.q_log_std.len() == q;
+        if ok {
+            Ok(())
+        } else {
+            Err(TrainError::State(format!(
+                "expected {m} members × {p} parameters, {q} latent values and {} data",
+                self.data.len()
+            )))
+        }
+    }
+
+    /// The trained model: the state's member weights and the posteriors of all objects.
+    pub fn finish(&self, state: &TrainState) -> Model<N, L> {
+        let d = self.model.latent_dim();
+        let mut model = self
+            .model
+            .clone()
+            .with_members(state.members.clone())
+            .expect("engine keeps member sizes");
+        let posteriors = (0..self.n_objects).map(|k| state.posterior(k, d)).collect();
+        model
+            .set_posteriors(posteriors)
+            .expect("engine keeps latent sizes");
+        model
+    }
+
+    /// Runs one member's pass: forward + adjoint on its minibatch with the given noise.
+    fn member_pass(
+        &self,
+        params: &[f64],
+        batch_idx: &[usize],
+        eps: &[f64],
+        state: &TrainState,
+    ) -> MemberPass {
+        let d = self.model.latent_dim();
+        let s_count = self.config.latent_samples;
+        let net = self.model.net();
+        let outcome = self.model.outcome();
+        let n_out = net.io().outputs;
+        let mut batch = Batch::for_dims(&net.io());
+        let mut z = Vec::new();
+        let mut eps_at = 0;
+        for &t in batch_idx {
+            let objs = self.data.objects_of(t);
+            for _ in 0..s_count {
+                z.clear();
+                for &k in objs {
+                    for j in 0..d {
+                        let i = k * d + j;
+                        z.push(state.q_mean[i] + state.q_log_std[i].exp() * eps[eps_at]);
+                        eps_at += 1;
+                    }
+                }
+                batch.push_objects(
+                    self.data.globals_of(t),
+                    self.data.features_of(t),
+                    &z,
+                    objs.len(),
+                );
+            }
+        }
+        let scale = self.data.len() as f64 / batch_idx.len() as f64 / s_count as f64;
+        let mut grads = BatchGrads::zeros(params.len(), &batch);
+        let mut loss = 0.0;
+        let mut g = vec![0.0; n_out];
+        net.vjp_batch(
+            params,
+            &batch,
+            |out, d_out| {
+                for (r, (o, dd)) in out
+                    .chunks_exact(n_out)
+                    .zip(d_out.chunks_exact_mut(n_out))
+                    .enumerate()
+                {
+                    let t = batch_idx[r / s_count];
+                    let lp = outcome.log_likelihood_and_grad(o, self.data.outcomes[t], &mut g);
+                    loss -= scale * lp;
+                    for (x, gi) in dd.iter_mut().zip(&g) {
+                        *x = -scale * gi;
+                    }
+                }
+            },
+            &mut grads,
+        );
+        let mut d_mean = vec![0.0; state.q_mean.len()];
+        let mut d_log_std = vec![0.0; state.q_mean.len()];
+        let mut row_obj = 0; // object-row index into grads.latents
+        let mut eps_at = 0;
+        for &t in batch_idx {
+            let objs = self.data.objects_of(t);
+            for _ in 0..s_count {
+                for &k in objs {
+                    for j in 0..d {
+                        let i = k * d + j;
+                        let dz = grads.latents[row_obj * d + j];
+                        d_mean[i] += dz;
+                        d_log_std[i] += dz * state.q_log_std[i].exp() * eps[eps_at];
+                        eps_at += 1;
+                    }
+                    row_obj += 1;
+                }
+            }
+        }
+        MemberPass {
+            loss,
+            theta_grad: grads.params,
+            d_mean,
+            d_log_std,
+        }
+    }
+
+    /// KL(q ‖ p) of trainable objects and its gradient w.r.t. (μ, log σ), by forward mode.
+    fn kl_and_grad(&self, state: &TrainState, d_mean: &mut [f64], d_log_std: &mut [f64]) -> f64 {
+        let d = self.model.latent_dim();
+        let prior = self.model.prior();
+        let mut kl = 0.0;
+        for k in (0..self.n_objects).filter(|&k| self.trainable[k]) {
+            let r = k * d..(k + 1) * d;
+            let mean: Vec<Dual64> = state.q_mean[r.clone()]
+                .iter()
+                .map(|&x| Dual64::from(x))
+                .collect();
+            let log_std: Vec<Dual64> = state.q_log_std[r.clone()]
+                .iter()
+                .map(|&x| Dual64::from(x))
+                .collect();
+            // 2d forward passes of a d-term sum: negligible next to the network.
+            for j in 0..2 * d {
+                let (mut mu, mut ls) = (mean.clone(), log_std.clone());
+                if j < d {
+                    mu[j].eps = 1.0;
+                } else {
+                    ls[j - d].eps = 1.0;
+                }
+                let v = kl_diag_normal(&mu, &ls, prior);
+                if j < d {
+                    d_mean[k * d + j] += v.eps;
+                } else {
+                    d_log_std[k * d + j - d] += v.eps;
+                }
+                if j == 0 {
+                    kl += v.re;
+                }
+            }
+        }
+        kl
+    }
+
+    fn draw_noise(&self, loader: &mut Loader, batch_idx: &mut Vec<usize>) -> Vec<f64> {
+        loader.next_batch(self.config.batch_size.min(self.data.len()), batch_idx);
+        let d = self.model.latent_dim();
+        let n: usize = batch_idx
+            .iter()
+            .map(|&t| self.data.objects_of(t).len() * d)
+            .sum::<usize>()
+            * self.config.latent_samples;
+        (0..n)
+            .map(|_| StandardNormal.sample(&mut loader.rng))
+            .collect()
+    }
+
+    /// Negative mean log predictive density of the validation data (mixture over members ×
+    /// `validation_samples` draws of each q, with a fixed seed so the metric is a deterministic
+    /// function of the state).
+    pub fn validation_nlpd(&self, state: &TrainState) -> Option<f64> {
+        let val = self.validation.as_ref()?;
+        let d = self.model.latent_dim();
+        let s_count = self.config.validation_samples.max(1);
+        let net = self.model.net();
+        let n_out = net.io().outputs;
+        let mut rng = EngineRng::stream(self.config.seed, u64::MAX);
+        let mut batch = Batch::for_dims(&net.io());
+        let mut z = Vec::new();
+        for t in 0..val.len() {
+            for _ in 0..s_count {
+                z.clear();
+                for &k in val.objects_of(t) {
+                    for j in 0..d {
+                        let i = k * d + j;
+                        let e: f64 = StandardNormal.sample(&mut rng);
+                        z.push(state.q_mean[i] + state.q_log_std[i].exp() * e);
+                    }
+                }
+                batch.push_objects(
+                    val.globals_of(t),
+                    val.features_of(t),
+                    &z,
+                    val.objects_of(t).len(),
+                );
+            }
+        }
+        let m = state.members.len();
+        let mut lps = vec![Vec::with_capacity(m * s_count); val.len()];
+        let mut out = Vec::new();
+        for params in &state.members {
+            net.forward_batch(params, &batch, &mut out);
+            for (r, o) in out.chunks_exact(n_out).enumerate() {
+                let t = r / s_count;
+                lps[t].push(
+                    self.model
+                        .outcome()
+                        .log_likelihood::<f64>(o, val.outcomes[t]),
+                );
+            }
+        }
+        let log_k = ((m * s_count) as f64).ln();
+        let jac = if self.model.outcome().is_continuous() {
+            self.model.normalisation().log_outcome_scale()
+        } else {
+            0.0
+        };
+        let total: f64 = lps.iter().map(|v| log_sum_exp(v) - log_k - jac).sum();
+        Some(-total / val.len() as f64)
+    }
+}
+
+impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
+    type State = TrainState;
+    type Record = TrainRecord;
+
+    fn step(&self, state: &mut TrainState) -> Result<TrainRecord, StepError> {
+        let m_count = state.members.len();
+        // Every member draws its batch and noise from its own stream (advanced even if the
+        // step is rejected, so a retry sees fresh randomness).
+        let draws: Vec<(Vec<usize>, Vec<f64>)> = state
+            .loaders
+            .par_iter_mut()
+            .map(|loader| {
+                let mut idx = Vec::new();
+                let eps = self.draw_noise(loader, &mut idx);
+                (idx, eps)
+            })
+            .collect();
+        let snapshot: &TrainState = state;
+        let passes: Vec<MemberPass> = (0..m_count)
+            .into_par_iter()
+            .map(|m| self.member_pass(&snapshot.members[m], &draws[m].0, &draws[m].1, snapshot))
+            .collect();
+        for (m, p) in passes.iter().enumerate() {
+            if !p.loss.is_finite() {
+                return Err(StepError::non_finite(format!("member {m} loss"), p.loss));
+            }
+            if self.config.train_theta
+                && let Some((i, v)) = first_non_finite(&p.theta_grad)
+            {
+                return Err(StepError::non_finite(
+                    format!("member {m} gradient[{i}]"),
+                    v,
+                ));
+            }
+        }
+        let loss_theta = passes.iter().map(|p| p.loss).sum::<f64>() / m_count as f64;
+        let latent_passes = match self.config.schedule {
+            Schedule::BlockCoordinate if self.config.train_theta => {
+                let mut updated = state.members.clone();
+                for (m, p) in passes.iter().enumerate() {
+                    let mut opt = state.theta_opt[m].clone();
+                    self.config
+                        .theta_optimizer
+                        .step(&mut opt, &mut updated[m], &p.theta_grad);
+                }
+                let snapshot: &TrainState = state;
+                let second: Vec<MemberPass> = (0..m_count)
+                    .into_par_iter()
+                    .map(|m| self.member_pass(&updated[m], &draws[m].0, &draws[m].1, snapshot))
+                    .collect();
+                Some(second)
+            }
+            _ => None,
+        };
+        let lp = latent_passes.as_ref().unwrap_or(&passes);
+        let n_q = state.q_mean.len();
+        let mut grad = vec![0.0; 2 * n_q];
+        let (gm, gs) = grad.split_at_mut(n_q);
+        for p in lp {
+            for i in 0..n_q {
+                gm[i] += p.d_mean[i] / m_count as f64;
+                gs[i] += p.d_log_std[i] / m_count as f64;
+            }
+        }
+        let kl = self.kl_and_grad(state, gm, gs);
+        let d = self.model.latent_dim().max(1);
+        for k in 0..self.n_objects {
+            if !self.trainable[k] {
+                gm[k * d..(k + 1) * d].iter_mut().for_each(|g| *g = 0.0);
+                gs[k * d..(k + 1) * d].iter_mut().for_each(|g| *g = 0.0);
+            }
+        }
+        if let Some((i, v)) = first_non_finite(&grad) {
+            let object = (i % n_q) / d;
+            return Err(StepError::non_finite(
+                format!("object {object} latent gradient"),
+                v,
+            ));
+        }
+        let loss_z = lp.iter().map(|p| p.loss).sum::<f64>() / m_count as f64 + kl;
+        // All checks passed: apply.
+        if self.config.train_theta {
+            for (m, p) in passes.iter().enumerate() {
+                self.config.theta_optimizer.step(
+                    &mut state.theta_opt[m],
+                    &mut state.members[m],
+                    &p.theta_grad,
+                );
+            }
+        }
+        if n_q > 0 {
+            let mut q: Vec<f64> = state
+                .q_mean
+                .iter()
+                .chain(&state.q_log_std)
+                .copied()
+                .collect();
+            self.config
+                .latent_optimizer
+                .step(&mut state.q_opt, &mut q, &grad);
+            state.q_mean.copy_from_slice(&q[..n_q]);
+            state.q_log_std.copy_from_slice(&q[n_q..]);
+        }
+        state.step += 1;
+        Ok(TrainRecord {
+            loss_theta,
+            loss_z,
+            kl,
+            epoch: state.loaders[0].epoch,
+        })
+    }
+
+    fn validate(&self, state: &TrainState) -> Option<f64> {
+        self.validation_nlpd(state)
+    }
+}
