@@ -1,0 +1,55 @@
+//! `ofm bench train-step`: one joint training step of the throwing model.
+
+use super::median_time;
+use ofm_dsl::prelude::*;
+use ofm_inference::engine::Engine;
+use ofm_inference::train::{TrainConfig, TrainEngine};
+use rand::{RngExt, SeedableRng};
+use serde_json::{Value, json};
+
+/// The throwing model of DESIGN §5.1: MLP 16 → 64 with ReLU, the 2-d latent re-injected before
+/// every layer, 2 observed inputs, Gaussian head σ = 0.1 + e^s, 10 members.
+pub fn throwing_model() -> Model<Mlp, Gaussian> {
+    Model::builder()
+        .objects(Latents::per_object(2))
+        .observed(Features::new(&["angle", "spin"]))
+        .dynamics(Ensemble::of(
+            10,
+            Mlp::new([16, 64]).relu().reinject_latents(),
+        ))
+        .outcome(Gaussian::heteroscedastic().min_scale(0.1))
+        .build()
+        .expect("the throwing model is valid")
+}
+
+/// 1000 random transitions over 20 objects (values do not affect the timing).
+pub fn synthetic_throws(n: usize, objects: usize, seed: u64) -> Vec<Transition> {
+    let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|i| Transition {
+            objects: vec![i % objects],
+            object_features: vec![],
+            globals: vec![rng.random_range(-1.7..1.7), rng.random_range(-1.7..1.7)],
+            outcome: rng.random_range(-2.0..2.0),
+        })
+        .collect()
+}
+
+/// `{"ms_per_step": …}` for exactly the step: 10 members × batch 16 × 10 latent samples,
+/// 20 objects, 1000 data points, Adam on θ and on q(Z), on the global rayon pool.
+pub fn bench_train_step() -> Value {
+    let model = throwing_model();
+    let data = synthetic_throws(1000, 20, 1);
+    let engine = TrainEngine::new(&model, &data, 20, TrainConfig::default()).expect("valid engine");
+    let mut state = engine.init_state();
+    let seconds = median_time(|| {
+        engine.step(&mut state).expect("finite step");
+    });
+    json!({
+        "ms_per_step": seconds * 1e3,
+        "members": 10,
+        "batch_per_member": 16,
+        "latent_samples": 10,
+        "threads": rayon::current_num_threads(),
+    })
+}
