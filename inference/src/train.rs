@@ -758,3 +758,21 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
         self.validation_nlpd(state)
     }
 }
+
+/// Trains `model` on `data` (objects `0..n_objects`) for `steps` steps of `config` and returns
+/// the trained model (weights and per-object posteriors). A convenience over
+/// [`TrainEngine`] + [`Runner`](crate::engine::Runner) for callers that need no observers.
+pub fn train<N: Network, L: Likelihood>(
+    model: &Model<N, L>,
+    data: &[Transition],
+    n_objects: usize,
+    config: TrainConfig,
+    steps: u64,
+) -> Result<Model<N, L>, TrainError> {
+    let engine = TrainEngine::new(model, data, n_objects, config)?;
+    let report = crate::engine::Runner::new(&engine)
+        .max_steps(steps)
+        .run(engine.init_state())
+        .map_err(|e| TrainError::State(e.to_string()))?;
+    Ok(engine.finish(&report.state))
+}

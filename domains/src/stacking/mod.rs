@@ -32,3 +32,5 @@ pub use overhang::{OverhangOutcome, execute_overhang, optimal_overhang};
 pub use rapier_check::{RapierConfig, RapierOutcome};
 pub use stability::{Stability, analyze};
 pub use tower::{BlockSpec, Tower, TowerConfig, TowerError, TowerSpec, sample_tower};
+
+pub mod model;

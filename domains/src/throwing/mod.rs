@@ -66,3 +66,5 @@ pub use ball::{
 pub use data::{ThrowDataset, ThrowRecord};
 pub use error::ThrowError;
 pub use sim::{BallState, Shelf, Surface, ThrowOutcome, ThrowSimulator, Trajectory};
+
+pub mod model;

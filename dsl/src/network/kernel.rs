@@ -1,34 +1,17 @@
-//! Small dense matrix kernels for the batched layers, in safe Rust.
+//! Small dense matrix kernels for the batched layers.
 //!
-//! The workspace forbids `unsafe`, so `matrixmultiply::dgemm` (an `unsafe fn`) cannot be called
-//! and no runtime CPU-feature dispatch is possible: these kernels are written so that LLVM
-//! vectorises them for the baseline target (SSE2 on x86-64) — fixed-size register tiles of
-//! independent accumulators, contiguous inner loops and bounds checks hoisted out of them.
+//! The products go to `matrixmultiply` (runtime AVX2/FMA dispatch) through one audited unsafe
+//! call; the rest is safe Rust written so that LLVM vectorises it.
 //!
 //! All matrices are row-major. Batched activations are stored *feature-major* (`features × n`,
 //! one row per feature, one column per sample/node/edge) so that the long batch dimension is the
 //! contiguous, vectorised one.
 
-use std::cell::Cell;
-
-// Tile shapes were chosen by timing the networks' products (n = 160 … 640 columns) on the
-// development machine under SSE2 codegen. `A` is packed first, each element stored twice
-// (`[a, a]`), so that the tile loop broadcasts it with one aligned load instead of a
-// load-and-shuffle; 4 × 4 tiles then keep their 8 accumulators, the `B` row and the broadcasts in
-// the 16 XMM registers (≈ 7 GMAC/s on 64 × 64 × 640, against ≈ 6 unpacked).
-
-/// Rows of the register tile of [`gemm`].
-const MR: usize = 4;
-/// Columns of the register tile of [`gemm`].
-const NR: usize = 4;
-
-thread_local! {
-    /// Packing buffer of [`gemm`], reused between calls.
-    static PACK: Cell<Vec<[f64; 2]>> = const { Cell::new(Vec::new()) };
-}
-
 /// `C = A·B` (or `C += A·B` when `accumulate`), with `A` `m × k` (row stride `lda`),
 /// `B` `k × n` and `C` `m × n` both contiguous.
+///
+/// Runs on `matrixmultiply`'s packed kernels, which select AVX2/FMA (or AVX-512 where
+/// available) at run time.
 pub(crate) fn gemm(
     m: usize,
     n: usize,
@@ -42,7 +25,6 @@ pub(crate) fn gemm(
     if m == 0 || n == 0 {
         return;
     }
-    let b = &b[..k * n];
     let c = &mut c[..m * n];
     if k == 0 {
         if !accumulate {
@@ -50,93 +32,17 @@ pub(crate) fn gemm(
         }
         return;
     }
-    let mut pack = PACK.take();
-    let mut i = 0;
-    while i < m {
-        let mr = (m - i).min(MR);
-        let c_rows = &mut c[i * n..(i + mr) * n];
-        match mr {
-            4 => row_block::<4>(n, k, a, lda, i, b, c_rows, accumulate, &mut pack),
-            3 => row_block::<3>(n, k, a, lda, i, b, c_rows, accumulate, &mut pack),
-            2 => row_block::<2>(n, k, a, lda, i, b, c_rows, accumulate, &mut pack),
-            _ => row_block::<1>(n, k, a, lda, i, b, c_rows, accumulate, &mut pack),
-        }
-        i += mr;
-    }
-    PACK.set(pack);
+    let b = &b[..k * n];
+    let a = &a[..(m - 1) * lda + k];
+    assert!(lda >= k, "row stride {lda} < k {k}");
+    dgemm(
+        (m, k, n),
+        (a, lda as isize, 1),
+        (b, n as isize, 1),
+        if accumulate { 1.0 } else { 0.0 },
+        (c, n as isize, 1),
+    );
 }
-
-/// Rows `i..i + R` of `C`: packs them of `A` (`pack[p·R + r] = [a, a]`) and runs the tiles.
-#[inline(always)]
-fn row_block<const R: usize>(
-    n: usize,
-    k: usize,
-    a: &[f64],
-    lda: usize,
-    i: usize,
-    b: &[f64],
-    c_rows: &mut [f64],
-    accumulate: bool,
-    pack: &mut Vec<[f64; 2]>,
-) {
-    let a_rows: [&[f64]; R] = std::array::from_fn(|r| &a[(i + r) * lda..(i + r) * lda + k]);
-    pack.clear();
-    for p in 0..k {
-        for row in &a_rows {
-            pack.push([row[p]; 2]);
-        }
-    }
-    let mut j = 0;
-    while j + NR <= n {
-        tile::<R, NR>(n, k, pack, b, j, c_rows, accumulate);
-        j += NR;
-    }
-    if j + 2 <= n {
-        tile::<R, 2>(n, k, pack, b, j, c_rows, accumulate);
-        j += 2;
-    }
-    if j < n {
-        tile::<R, 1>(n, k, pack, b, j, c_rows, accumulate);
-    }
-}
-
-#[inline(always)]
-fn tile<const R: usize, const C: usize>(
-    n: usize,
-    k: usize,
-    pack: &[[f64; 2]],
-    b: &[f64],
-    j: usize,
-    c_rows: &mut [f64],
-    accumulate: bool,
-) {
-    let mut acc = [[0.0f64; C]; R];
-    let pack = &pack[..k * R];
-    for (ap, b_row) in pack.chunks_exact(R).zip(b[j..].chunks(n)) {
-        let b_row: &[f64; C] = b_row[..C].try_into().expect("tile width");
-        for r in 0..R {
-            let a2 = ap[r];
-            for l in 0..C {
-                acc[r][l] += a2[l % 2] * b_row[l];
-            }
-        }
-    }
-    for r in 0..R {
-        let c_row = &mut c_rows[r * n + j..r * n + j + C];
-        if accumulate {
-            for l in 0..C {
-                c_row[l] += acc[r][l];
-            }
-        } else {
-            c_row.copy_from_slice(&acc[r]);
-        }
-    }
-}
-
-/// Lanes of the vectorised reduction of [`gemm_abt`]: 4 SSE2 accumulators per dot product.
-/// (Tiles of several rows of `A` or `B` timed slower: LLVM's SLP vectoriser then pairs
-/// accumulators across rows, which costs a shuffle per product, instead of along `k`.)
-const TL: usize = 8;
 
 /// `C += A·Bᵀ` with `A` `m × k`, `B` `n × k` (both contiguous) and `C` `m × n` with row stride
 /// `ldc` — the weight-gradient product `dW += dZ·Xᵀ`, reducing over the batch.
@@ -152,33 +58,62 @@ pub(crate) fn gemm_abt(
     if m == 0 || n == 0 || k == 0 {
         return;
     }
-    for i in 0..m {
-        let a_row = &a[i * k..(i + 1) * k];
-        let c_row = &mut c[i * ldc..i * ldc + n];
-        for (j, cv) in c_row.iter_mut().enumerate() {
-            *cv += dot(a_row, &b[j * k..(j + 1) * k]);
-        }
-    }
+    assert!(ldc >= n, "row stride {ldc} < n {n}");
+    let a = &a[..m * k];
+    let b = &b[..n * k];
+    let c = &mut c[..(m - 1) * ldc + n];
+    // Bᵀ is B read with row stride 1 and column stride k.
+    dgemm(
+        (m, k, n),
+        (a, k as isize, 1),
+        (b, 1, k as isize),
+        1.0,
+        (c, ldc as isize, 1),
+    );
 }
 
-/// `Σ a_p b_p` with [`TL`] independent partial sums.
-#[inline(always)]
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0f64; TL];
-    let mut ca = a.chunks_exact(TL);
-    let mut cb = b.chunks_exact(TL);
-    for (x, y) in (&mut ca).zip(&mut cb) {
-        let x: &[f64; TL] = x.try_into().expect("lane width");
-        let y: &[f64; TL] = y.try_into().expect("lane width");
-        for l in 0..TL {
-            acc[l] += x[l] * y[l];
-        }
+/// The one unsafe call of the workspace: `C ← A·B + β·C` through `matrixmultiply::dgemm`.
+///
+/// Every operand is a slice with its (row, column) strides, all non-negative; the callers above
+/// cut each slice to exactly the extent its shape and strides address, so the checks here
+/// guarantee that no index outside a slice is formed.
+#[allow(unsafe_code)]
+fn dgemm(
+    (m, k, n): (usize, usize, usize),
+    (a, rsa, csa): (&[f64], isize, isize),
+    (b, rsb, csb): (&[f64], isize, isize),
+    beta: f64,
+    (c, rsc, csc): (&mut [f64], isize, isize),
+) {
+    let extent = |rows: usize, cols: usize, rs: isize, cs: isize| {
+        (rows - 1) * rs as usize + (cols - 1) * cs as usize + 1
+    };
+    assert!(m > 0 && k > 0 && n > 0);
+    assert!([rsa, csa, rsb, csb, rsc, csc].iter().all(|&s| s >= 1));
+    assert!(a.len() >= extent(m, k, rsa, csa), "A too short");
+    assert!(b.len() >= extent(k, n, rsb, csb), "B too short");
+    assert!(c.len() >= extent(m, n, rsc, csc), "C too short");
+    // SAFETY: the asserts above bound every element matrixmultiply reads (A: m × k, B: k × n)
+    // or writes (C: m × n) by the lengths of the borrowed slices; C is borrowed mutably, so it
+    // aliases neither A nor B.
+    unsafe {
+        matrixmultiply::dgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            rsa,
+            csa,
+            b.as_ptr(),
+            rsb,
+            csb,
+            beta,
+            c.as_mut_ptr(),
+            rsc,
+            csc,
+        );
     }
-    let mut s = ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]));
-    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
-        s += x * y;
-    }
-    s
 }
 
 /// `dst[c][r] = src[r * lds + c]` for an `rows × cols` block of `src`; `dst` is `cols × rows`.
