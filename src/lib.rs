@@ -28,3 +28,9 @@ pub use ofm_dsl as dsl;
 pub use ofm_inference as inference;
 
 pub mod bench;
+pub mod reproduce;
+
+/// The tutorial in `docs/tutorial.md`, compiled and run as doctests.
+#[cfg(doctest)]
+#[doc = include_str!("../docs/tutorial.md")]
+pub struct TutorialDoctests;

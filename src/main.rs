@@ -35,6 +35,9 @@ enum Command {
         #[command(subcommand)]
         command: StackingCommand,
     },
+    /// Reproduce the paper's experiments (Figures 2 and 3): training, adaptation runs,
+    /// figures and summary.md in --out.
+    Reproduce(ofm::reproduce::ReproduceArgs),
 }
 
 #[derive(Subcommand)]
@@ -121,6 +124,16 @@ fn run(cli: Cli) -> Result<serde_json::Value, String> {
             }
             BenchCommand::Stability { seed } => ofm::bench::stability::bench_stability(seed),
         }),
+        Command::Reproduce(args) => {
+            let summary = ofm::reproduce::run(&args).map_err(|e| e.to_string())?;
+            eprintln!(
+                "figures and summary.md written to {} ({} runs, {:.0} s)",
+                summary.out.display(),
+                summary.runs,
+                summary.seconds
+            );
+            serde_json::to_value(summary).map_err(|e| e.to_string())
+        }
         Command::Throwing {
             command:
                 ThrowingCommand::Simulate {

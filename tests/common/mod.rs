@@ -3,3 +3,4 @@
 
 pub mod conjugate;
 pub mod objects;
+pub mod toy;

@@ -33,4 +33,5 @@ pub use rapier_check::{RapierConfig, RapierOutcome};
 pub use stability::{Stability, analyze};
 pub use tower::{BlockSpec, Tower, TowerConfig, TowerError, TowerSpec, sample_tower};
 
+pub mod env;
 pub mod model;

@@ -89,5 +89,5 @@ pub fn normalisation(data: &[Transition]) -> Normalisation {
 
 /// The 2-block tower of `top` placed at `top_pos` on `bottom` (at the origin).
 pub fn pair_tower(bottom: &Block, top: &Block, top_pos: [f64; 2]) -> Option<Tower> {
-    Tower::new(vec![bottom.clone(), top.clone()], vec![[0.0, 0.0], top_pos]).ok()
+    Tower::new(vec![*bottom, *top], vec![[0.0, 0.0], top_pos]).ok()
 }

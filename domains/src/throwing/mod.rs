@@ -67,4 +67,5 @@ pub use data::{ThrowDataset, ThrowRecord};
 pub use error::ThrowError;
 pub use sim::{BallState, Shelf, Surface, ThrowOutcome, ThrowSimulator, Trajectory};
 
+pub mod env;
 pub mod model;

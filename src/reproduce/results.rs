@@ -1,0 +1,105 @@
+//! The results of `ofm reproduce`: one record per adaptation/testing run, with the task metric
+//! after every acquisition. Shards write these; `--merge` reads them back.
+
+use serde::{Deserialize, Serialize};
+
+/// Which of the paper's figures a run belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Figure {
+    /// Figure 2 left: stacking regret, information gain vs random vs no-latent baseline.
+    Fig2Stacking,
+    /// Figure 2 right: throwing RMSE, the same three strategies.
+    Fig2Throwing,
+    /// Figure 3: stacking regret, ensemble vs single network (both information gain).
+    Fig3,
+}
+
+impl Figure {
+    /// File stem of the figure's SVG and CSV.
+    pub fn stem(self) -> &'static str {
+        match self {
+            Figure::Fig2Stacking => "figure2_stacking",
+            Figure::Fig2Throwing => "figure2_throwing",
+            Figure::Fig3 => "figure3",
+        }
+    }
+    /// The metric plotted.
+    pub fn metric(self) -> &'static str {
+        match self {
+            Figure::Fig2Throwing => "rmse",
+            _ => "regret",
+        }
+    }
+    /// Title as in the paper.
+    pub fn title(self) -> &'static str {
+        match self {
+            Figure::Fig2Stacking => "Stacking: regret after each acquisition",
+            Figure::Fig2Throwing => "Throwing: RMSE after each acquisition",
+            Figure::Fig3 => "Stacking: ensemble vs single network",
+        }
+    }
+}
+
+/// The learners and acquisition rules compared.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Strategy {
+    /// Latent model, information-gain acquisition.
+    InformationGain,
+    /// Latent model, random acquisition.
+    Random,
+    /// No-latent deep ensemble fine-tuned on the new object's data, acquiring by BALD.
+    NoLatentBaseline,
+    /// Latent model with a single network (M = 1), information-gain acquisition.
+    SingleNetwork,
+}
+
+impl Strategy {
+    /// Legend label.
+    pub fn label(self) -> &'static str {
+        match self {
+            Strategy::InformationGain => "information gain",
+            Strategy::Random => "random",
+            Strategy::NoLatentBaseline => "no-latent ensemble (BALD)",
+            Strategy::SingleNetwork => "single network (M = 1)",
+        }
+    }
+}
+
+/// One adaptation/testing run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunResult {
+    /// The figure.
+    pub figure: Figure,
+    /// The strategy.
+    pub strategy: Strategy,
+    /// Run index (0-based) within (figure, strategy).
+    pub run: usize,
+    /// The run's seed (derived from the command's seed, figure, strategy and run).
+    pub seed: u64,
+    /// Metric name ("regret" or "rmse").
+    pub metric: String,
+    /// The metric after 0, 1, …, budget acquisitions.
+    pub values: Vec<f64>,
+    /// The experiments chosen, as JSON (one per acquisition).
+    pub actions: Vec<serde_json::Value>,
+    /// Their outcomes.
+    pub outcomes: Vec<f64>,
+}
+
+/// Everything a reproduction run (or a merge of shards) produced.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Results {
+    /// The configuration, as JSON (shards must agree on it to be merged).
+    pub config: serde_json::Value,
+    /// All runs, sorted by (figure, strategy, run).
+    pub runs: Vec<RunResult>,
+}
+
+impl Results {
+    /// Sorts runs into their canonical order.
+    pub fn sort(&mut self) {
+        self.runs.sort_by_key(|r| (r.figure, r.strategy, r.run));
+    }
+}
