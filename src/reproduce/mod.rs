@@ -425,11 +425,16 @@ fn train_throwing(
     cache: &Path,
     show: bool,
 ) -> Result<ThrowingModels, ReproduceError> {
-    let path = cache.join(cache_key(
-        "throwing",
-        &serde_json::to_value(s).map_err(experiment("config"))?,
-        seed,
-    ));
+    // Only what the training phase depends on keys the cache.
+    let key = serde_json::json!([
+        s.balls,
+        s.throws_per_ball,
+        s.members,
+        s.train_steps,
+        s.batch_size,
+        s.latent_samples
+    ]);
+    let path = cache.join(cache_key("throwing", &key, seed));
     if let Some(m) = load_cached(&path) {
         return Ok(m);
     }
@@ -508,11 +513,15 @@ fn train_stacking(
     cache: &Path,
     show: bool,
 ) -> Result<StackingModels, ReproduceError> {
-    let path = cache.join(cache_key(
-        "stacking",
-        &serde_json::to_value(s).map_err(experiment("config"))?,
-        seed,
-    ));
+    let key = serde_json::json!([
+        s.blocks,
+        s.towers,
+        s.members,
+        s.train_steps,
+        s.batch_size,
+        s.latent_samples
+    ]);
+    let path = cache.join(cache_key("stacking", &key, seed));
     if let Some(m) = load_cached(&path) {
         return Ok(m);
     }
