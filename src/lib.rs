@@ -28,6 +28,7 @@ pub use ofm_dsl as dsl;
 pub use ofm_inference as inference;
 
 pub mod bench;
+pub mod byod;
 pub mod reproduce;
 
 /// The tutorial in `docs/tutorial.md`, compiled and run as doctests.

@@ -38,6 +38,9 @@ enum Command {
     /// Reproduce the paper's experiments (Figures 2 and 3): training, adaptation runs,
     /// figures and summary.md in --out.
     Reproduce(ofm::reproduce::ReproduceArgs),
+    /// Bring-your-own-data commands: train, adapt, suggest, predict.
+    #[command(flatten)]
+    Byod(ofm::byod::ByodCommand),
 }
 
 #[derive(Subcommand)]
@@ -124,6 +127,7 @@ fn run(cli: Cli) -> Result<serde_json::Value, String> {
             }
             BenchCommand::Stability { seed } => ofm::bench::stability::bench_stability(seed),
         }),
+        Command::Byod(_) => Err("handled in main".into()),
         Command::Reproduce(args) => {
             let summary = ofm::reproduce::run(&args).map_err(|e| e.to_string())?;
             eprintln!(
@@ -175,7 +179,18 @@ fn run(cli: Cli) -> Result<serde_json::Value, String> {
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    // suggest and predict stream JSON Lines, so these commands write their own output.
+    if let Command::Byod(command) = &cli.command {
+        return match ofm::byod::run_command(command, &mut std::io::stdout().lock()) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::from(2)
+            }
+        };
+    }
+    match run(cli) {
         Ok(value) => {
             println!("{value}");
             ExitCode::SUCCESS
