@@ -245,3 +245,44 @@ fn vi_and_smc_are_bit_identical_for_one_and_two_threads() {
     let two = pool(2).install(run);
     assert_eq!(one, two);
 }
+
+#[test]
+fn predictive_mixture_matches_the_exact_predictive_and_rejects_unknown_objects() {
+    use ofm::inference::predictive::predictive;
+    let p = problem();
+    let exact = p.posterior();
+    let model = conjugate::model(2, p.sigma).unwrap();
+    let data = conjugate::transitions(&p);
+    let state = adapt_smc(&model, &data, 0, &SmcSettings::default(), 4).unwrap();
+    let w = particles_of(&state).unwrap();
+    let a = [0.7, -1.2];
+    let t = Transition {
+        objects: vec![0],
+        object_features: vec![],
+        globals: a.to_vec(),
+        outcome: 0.0,
+    };
+    let mix = predictive(&model, &t, 0, &w).unwrap();
+    // y | D ~ N(aᵀm, aᵀΣa + σ²).
+    let mean: f64 = a.iter().zip(&exact.mean).map(|(a, m)| a * m).sum();
+    let var = (0..2)
+        .flat_map(|i| (0..2).map(move |j| (i, j)))
+        .map(|(i, j)| a[i] * exact.cov[i * 2 + j] * a[j])
+        .sum::<f64>()
+        + p.sigma * p.sigma;
+    // Particle error of the mean ≈ sd(aᵀz)/√(N/4) ≈ 0.01 here; allow 0.03, and 10 % on the
+    // variance (dominated by σ²).
+    assert!((mix.mean() - mean).abs() < 0.03, "{} vs {mean}", mix.mean());
+    assert!((mix.variance() / var - 1.0).abs() < 0.1);
+    let median = mix.quantile(0.5);
+    assert!((median - mean).abs() < 0.03);
+    assert!((mix.cdf(median) - 0.5).abs() < 1e-6);
+    let exact_lpd = -0.5 * ((1.0 - mean).powi(2) / var + (2.0 * std::f64::consts::PI * var).ln());
+    assert!((mix.log_density(1.0) - exact_lpd).abs() < 0.05);
+    // Object 3 is neither the new object nor a training object with a posterior.
+    let unknown = Transition {
+        objects: vec![3],
+        ..t
+    };
+    assert!(predictive(&model, &unknown, 0, &w).is_err());
+}

@@ -16,7 +16,8 @@ fn accuracy<N: Network, L: Likelihood>(m: &Model<N, L>, held_out: &[Transition])
         .filter(|t| {
             // Every object is a training block: the predictive uses its own posterior; the
             // "new object" slot is unused (id usize::MAX), so only posterior means enter.
-            let mix = predictive(m, t, usize::MAX, &WeightedLatents::uniform(d, vec![0.0; d]));
+            let mix = predictive(m, t, usize::MAX, &WeightedLatents::uniform(d, vec![0.0; d]))
+                .expect("held-out towers use training blocks");
             (mix.prob() > 0.5) == (t.outcome == 1.0)
         })
         .count();

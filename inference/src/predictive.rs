@@ -3,7 +3,7 @@
 //!
 //! (Averaging raw network outputs — means and log-scales — is not a mixture; ofm never does it.)
 
-use ofm_dsl::model::{Model, Transition};
+use ofm_dsl::model::{DataError, Model, Transition};
 use ofm_dsl::network::Network;
 use ofm_dsl::outcome::{Conditional, Likelihood};
 use ofm_dsl::scalar::log_sum_exp;
@@ -149,6 +149,10 @@ impl Mixture {
 
 /// Latent values for the objects of a transition other than the one being adapted: their
 /// posterior means (others fixed; DESIGN §4 allows fixed or marginalised).
+///
+/// # Panics
+/// If an id other than `new_object` has no posterior in the model; [`predictive`] checks this
+/// and returns an error instead.
 pub fn fixed_latents<N: Network, L: Likelihood>(
     model: &Model<N, L>,
     t: &Transition,
@@ -171,13 +175,27 @@ pub fn fixed_latents<N: Network, L: Likelihood>(
 /// `latents` and any other object at its posterior mean.
 ///
 /// `new_object` is the id the new object has in `t.objects`. Every (member, point) pair is one
-/// component with weight w_s / M.
+/// component with weight w_s / M. Errors if the transition does not fit the model or names an
+/// object that is neither `new_object` nor a training object with a posterior.
 pub fn predictive<N: Network, L: Likelihood>(
     model: &Model<N, L>,
     t: &Transition,
     new_object: usize,
     latents: &WeightedLatents,
-) -> Mixture {
+) -> Result<Mixture, DataError> {
+    let known = model.posteriors().len();
+    model.check_transition(0, t, None)?;
+    if let Some(&id) = t
+        .objects
+        .iter()
+        .find(|&&id| id != new_object && id >= known)
+    {
+        return Err(DataError::UnknownObject {
+            index: 0,
+            id,
+            known,
+        });
+    }
     let m = model.n_members();
     let mut batch = model.batch();
     for s in 0..latents.len() {
@@ -197,8 +215,8 @@ pub fn predictive<N: Network, L: Likelihood>(
             weights.push(latents.weights[s] / m as f64);
         }
     }
-    Mixture {
+    Ok(Mixture {
         components,
         weights,
-    }
+    })
 }

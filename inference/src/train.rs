@@ -103,6 +103,9 @@ pub enum TrainError {
     /// A state does not fit the engine (e.g. a checkpoint from another run).
     #[error("state does not fit the engine: {0}")]
     State(String),
+    /// The training run failed (e.g. too many rejected steps).
+    #[error("training run: {0}")]
+    Run(String),
 }
 
 /// Transitions in network units, flattened for fast batch assembly.
@@ -773,6 +776,6 @@ pub fn train<N: Network, L: Likelihood>(
     let report = crate::engine::Runner::new(&engine)
         .max_steps(steps)
         .run(engine.init_state())
-        .map_err(|e| TrainError::State(e.to_string()))?;
+        .map_err(|e| TrainError::Run(e.to_string()))?;
     Ok(engine.finish(&report.state))
 }
