@@ -4,7 +4,13 @@
 //!   ball ([`ThrowOutcome`]); [`ThrowSimulator::trajectory`] also records every step;
 //! - [`Ball`] holds the per-ball properties, [`HiddenProperties`] says which of them are latent
 //!   and samples them, [`Throw`] is the action (angle, spin; positive spin is topspin);
-//! - [`ThrowDataset`] generates (in parallel, deterministically), saves and loads data sets.
+//! - [`ThrowDataset`] generates (in parallel, deterministically), saves and loads data sets;
+//! - [`model`] is the model program, [`env`] the adaptation environment and the goal task.
+//!
+//! Free flight away from surfaces and steady rolling on a flat surface are integrated by ofm
+//! with exactly the laws (and, for rolling, the step order) rapier applies; rapier handles every
+//! contact event. `ThrowSimulator::fast_rolling(false)` keeps rapier for the whole roll (the
+//! two agree within 0.6 mm on 500 random throws; `domains/tests/throwing_fast_path.rs`).
 //!
 //! # Physics
 //!
