@@ -363,9 +363,25 @@ fn cache_key(tag: &str, json: &serde_json::Value, seed: u64) -> String {
     format!("{tag}-{h:016x}.json")
 }
 
-fn load_cached<T: serde::de::DeserializeOwned>(path: &Path) -> Option<T> {
-    let text = std::fs::read_to_string(path).ok()?;
-    serde_json::from_str(&text).ok()
+/// The value cached under (`tag`, `key`, `seed`) in `cache`, or `build()`'s result, saved there.
+/// An unreadable cache file is rebuilt rather than trusted.
+fn cached<T: Serialize + serde::de::DeserializeOwned>(
+    cache: &Path,
+    tag: &str,
+    key: &serde_json::Value,
+    seed: u64,
+    build: impl FnOnce() -> Result<T, ReproduceError>,
+) -> Result<T, ReproduceError> {
+    let path = cache.join(cache_key(tag, key, seed));
+    if let Some(value) = std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|text| serde_json::from_str(&text).ok())
+    {
+        return Ok(value);
+    }
+    let value = build()?;
+    save_cached(&path, &value)?;
+    Ok(value)
 }
 
 fn save_cached<T: Serialize>(path: &Path, value: &T) -> Result<(), ReproduceError> {
@@ -434,10 +450,16 @@ fn train_throwing(
         s.batch_size,
         s.latent_samples
     ]);
-    let path = cache.join(cache_key("throwing", &key, seed));
-    if let Some(m) = load_cached(&path) {
-        return Ok(m);
-    }
+    cached(cache, "throwing", &key, seed, || {
+        build_throwing(s, seed, show)
+    })
+}
+
+fn build_throwing(
+    s: &ThrowingSetup,
+    seed: u64,
+    show: bool,
+) -> Result<ThrowingModels, ReproduceError> {
     let sim = ThrowSimulator::default();
     if show {
         eprintln!(
@@ -489,9 +511,7 @@ fn train_throwing(
         show,
         "throwing (no latent)",
     )?;
-    let models = ThrowingModels { latent, plain };
-    save_cached(&path, &models)?;
-    Ok(models)
+    Ok(ThrowingModels { latent, plain })
 }
 
 /// The trained stacking models and the training blocks.
@@ -521,10 +541,16 @@ fn train_stacking(
         s.batch_size,
         s.latent_samples
     ]);
-    let path = cache.join(cache_key("stacking", &key, seed));
-    if let Some(m) = load_cached(&path) {
-        return Ok(m);
-    }
+    cached(cache, "stacking", &key, seed, || {
+        build_stacking(s, seed, show)
+    })
+}
+
+fn build_stacking(
+    s: &StackingSetup,
+    seed: u64,
+    show: bool,
+) -> Result<StackingModels, ReproduceError> {
     let ds = StackingDataset::generate(
         &StackingConfig {
             n_blocks: s.blocks,
@@ -578,14 +604,12 @@ fn train_stacking(
         show,
         "stacking (single network)",
     )?;
-    let models = StackingModels {
+    Ok(StackingModels {
         blocks: ds.blocks.clone(),
         latent,
         plain,
         single,
-    };
-    save_cached(&path, &models)?;
-    Ok(models)
+    })
 }
 
 fn loop_settings(
