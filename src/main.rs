@@ -61,6 +61,9 @@ enum BenchCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Measured f64 multiply–add peak of this machine and the arithmetic floor it puts under
+    /// `train-step` and `smc-update`.
+    Peak,
     /// Stability checks per second, closed form and rapier.
     Stability {
         /// Seed of the random towers.
@@ -122,6 +125,7 @@ fn run(cli: Cli) -> Result<serde_json::Value, String> {
             BenchCommand::Grad => ofm::bench::grad::bench_grad(),
             BenchCommand::TrainStep => ofm::bench::train::bench_train_step(),
             BenchCommand::SmcUpdate => ofm::bench::smc::bench_smc_update(),
+            BenchCommand::Peak => ofm::bench::peak::bench_peak(),
             BenchCommand::Simulate { throws, seed } => {
                 ofm::bench::simulate::bench_simulate(throws, seed)
             }

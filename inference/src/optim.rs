@@ -273,19 +273,32 @@ impl Optimizer for Adam {
         let t = state.t as f64;
         let bc1 = 1.0 - self.beta1.powf(t);
         let bc2 = 1.0 - self.beta2.powf(t);
-        let (b1, b2) = (self.beta1, self.beta2);
-        for (((p, &g), m), v) in params
-            .iter_mut()
-            .zip(grad)
-            .zip(state.m.iter_mut())
-            .zip(state.v.iter_mut())
-        {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            let m_hat = *m / bc1;
-            let v_hat = *v / bc2;
-            *p -= self.lr * m_hat / (v_hat.sqrt() + self.eps);
-        }
+        adam_update(
+            (self.lr, self.beta1, self.beta2, self.eps),
+            (bc1, bc2),
+            params,
+            grad,
+            (&mut state.m, &mut state.v),
+        );
+    }
+}
+
+/// Adam's per-coordinate update, compiled per instruction set (its square roots and divisions
+/// vectorise eight lanes wide under AVX-512) and picked at run time.
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn adam_update(
+    (lr, b1, b2, eps): (f64, f64, f64, f64),
+    (bc1, bc2): (f64, f64),
+    params: &mut [f64],
+    grad: &[f64],
+    (m, v): (&mut [f64], &mut [f64]),
+) {
+    for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(m).zip(v) {
+        *m = b1 * *m + (1.0 - b1) * g;
+        *v = b2 * *v + (1.0 - b2) * g * g;
+        let m_hat = *m / bc1;
+        let v_hat = *v / bc2;
+        *p -= lr * m_hat / (v_hat.sqrt() + eps);
     }
 }
 

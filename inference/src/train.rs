@@ -727,13 +727,15 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
         let loss_z = lp.iter().map(|p| p.loss).sum::<f64>() / m_count as f64 + kl;
         // All checks passed: apply.
         if self.config.train_theta {
-            for (m, p) in passes.iter().enumerate() {
-                self.config.theta_optimizer.step(
-                    &mut state.theta_opt[m],
-                    &mut state.members[m],
-                    &p.theta_grad,
-                );
-            }
+            // Members are independent: updating them in parallel changes no result.
+            state
+                .theta_opt
+                .par_iter_mut()
+                .zip(state.members.par_iter_mut())
+                .zip(passes.par_iter())
+                .for_each(|((opt, params), p)| {
+                    self.config.theta_optimizer.step(opt, params, &p.theta_grad);
+                });
         }
         if n_q > 0 {
             let mut q: Vec<f64> = state

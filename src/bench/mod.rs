@@ -2,6 +2,7 @@
 //! runs after a warm-up.
 
 pub mod grad;
+pub mod peak;
 pub mod simulate;
 pub mod smc;
 pub mod stability;

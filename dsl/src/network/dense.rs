@@ -81,24 +81,23 @@ impl Dense {
     /// Batched forward: `y = W x + b·1ᵀ` with `x` `inputs × n` and `y` `outputs × n`
     /// (feature-major, see the module docs).
     pub fn forward_batch(&self, params: &[f64], n: usize, x: &[f64], y: &mut [f64]) {
-        let y = &mut y[..self.outputs * n];
-        kernel::fill_rows(self.bias(params), n, y);
-        kernel::gemm(
+        kernel::affine_act(
             self.outputs,
             n,
             self.inputs,
             self.weights(params),
-            self.inputs,
+            self.bias(params),
             x,
+            Activation::Identity,
             y,
-            true,
+            None,
         );
     }
 
     /// Batched adjoint for the batch `x` (`inputs × n`) and output cotangent `dz`
     /// (`outputs × n`): adds `dz·xᵀ` to the weight gradient and the row sums of `dz` to the bias
     /// gradient in `dparams` (this layer's slice), and, if `dx` is given, writes (or adds, when
-    /// `accumulate_dx`) `Wᵀ·dz` into it (`inputs × n`). `scratch` is reused for `Wᵀ`.
+    /// `accumulate_dx`) `Wᵀ·dz` into it (`inputs × n`).
     pub fn backward_batch(
         &self,
         params: &[f64],
@@ -108,17 +107,14 @@ impl Dense {
         dparams: &mut [f64],
         dx: Option<&mut [f64]>,
         accumulate_dx: bool,
-        scratch: &mut Vec<f64>,
     ) {
         let (din, dout) = (self.inputs, self.outputs);
         let (dw, db) = dparams[..self.n_params()].split_at_mut(dout * din);
         kernel::gemm_abt(dout, din, n, &dz[..dout * n], &x[..din * n], dw, din);
         kernel::add_row_sums(&dz[..dout * n], n, db);
         if let Some(dx) = dx {
-            scratch.clear();
-            scratch.resize(din * dout, 0.0);
-            kernel::transpose(dout, din, self.weights(params), din, scratch);
-            kernel::gemm(din, n, dout, scratch, dout, dz, dx, accumulate_dx);
+            let wt = kernel::Strided::transposed(self.weights(params), din);
+            kernel::gemm_strided(din, n, dout, wt, dz, dx, accumulate_dx);
         }
     }
 }
@@ -147,7 +143,6 @@ pub(crate) struct Tape {
     ds: Vec<Vec<f64>>,
     g: Vec<f64>,
     gx: Vec<f64>,
-    wt: Vec<f64>,
     n: usize,
 }
 
@@ -183,8 +178,9 @@ pub(crate) struct Stack<'a> {
 
 impl Stack<'_> {
     /// Runs the stack on the input already in `tape` (see [`Tape::input`]); `extra` is
-    /// `extra_rows × n` (empty when `extra_rows == 0`).
-    pub fn forward(&self, params: &[f64], extra: &[f64], tape: &mut Tape) {
+    /// `extra_rows × n` (empty when `extra_rows == 0`). With `for_adjoint` the activations'
+    /// derivatives are kept for [`backward`](Stack::backward); a forward-only pass skips them.
+    pub fn forward(&self, params: &[f64], extra: &[f64], tape: &mut Tape, for_adjoint: bool) {
         let n = tape.n;
         let last = self.layers.len();
         for (l, layer) in self.layers.iter().enumerate() {
@@ -195,16 +191,21 @@ impl Stack<'_> {
             let extra_here = if l + 1 < last { self.extra_rows } else { 0 };
             y.resize((out_w + extra_here) * n, 0.0);
             let (y_main, y_extra) = y.split_at_mut(out_w * n);
-            layer
-                .dense
-                .forward_batch(layer.params(params), n, x, y_main);
             let d = &mut tape.ds[l];
-            if layer.act == Activation::Identity {
-                d.clear();
-            } else {
-                d.resize(out_w * n, 0.0);
-                layer.act.apply_batch(y_main, d);
-            }
+            let keep = for_adjoint && layer.act != Activation::Identity;
+            d.resize(if keep { out_w * n } else { 0 }, 0.0);
+            let lp = layer.params(params);
+            kernel::affine_act(
+                out_w,
+                n,
+                in_w,
+                layer.dense.weights(lp),
+                layer.dense.bias(lp),
+                x,
+                layer.act,
+                y_main,
+                keep.then_some(&mut d[..]),
+            );
             y_extra.copy_from_slice(&extra[..extra_here * n]);
         }
     }
@@ -224,9 +225,7 @@ impl Stack<'_> {
         dextra: &mut [f64],
     ) {
         let n = tape.n;
-        let Tape {
-            xs, ds, g, gx, wt, ..
-        } = tape;
+        let Tape { xs, ds, g, gx, .. } = tape;
         if self.layers.is_empty() {
             if let Some(dx) = dx {
                 let dx = &mut dx[..dout.len()];
@@ -260,7 +259,6 @@ impl Stack<'_> {
                     &mut dparams[range],
                     Some(gx),
                     false,
-                    wt,
                 );
                 let prev = in_w - self.extra_rows;
                 for (a, b) in dextra[..self.extra_rows * n]
@@ -280,7 +278,6 @@ impl Stack<'_> {
                     &mut dparams[range],
                     dx.as_deref_mut(),
                     accumulate_dx,
-                    wt,
                 );
             }
         }
@@ -330,16 +327,7 @@ mod tests {
         d.forward_batch(&p, n, &x, &mut y);
         let mut dp = vec![0.0; d.n_params()];
         let mut dx = vec![0.0; d.inputs * n];
-        d.backward_batch(
-            &p,
-            n,
-            &x,
-            &dz,
-            &mut dp,
-            Some(&mut dx),
-            false,
-            &mut Vec::new(),
-        );
+        d.backward_batch(&p, n, &x, &dz, &mut dp, Some(&mut dx), false);
 
         type D = DualSVec64<1>;
         let col = |m: &[f64], rows: usize, c: usize| -> Vec<f64> {

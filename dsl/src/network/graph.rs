@@ -272,7 +272,6 @@ struct Scratch {
     da0: Vec<f64>,
     dpa: Vec<f64>,
     dpb: Vec<f64>,
-    wt: Vec<f64>,
 }
 
 thread_local! {
@@ -294,7 +293,14 @@ fn zeroed(v: &mut Vec<f64>, len: usize) -> &mut [f64] {
 
 impl GraphNet {
     /// Batched forward over the whole batch (feature-major buffers in `s`).
-    fn forward_tape(&self, plan: &Plan, params: &[f64], batch: &Batch, s: &mut Scratch) {
+    fn forward_tape(
+        &self,
+        plan: &Plan,
+        params: &[f64],
+        batch: &Batch,
+        s: &mut Scratch,
+        for_adjoint: bool,
+    ) {
         debug_assert!(self.dims.is_some(), "GraphNet used before binding");
         let io = self.io();
         let (f, l, g) = (io.object_features, io.latent, io.globals);
@@ -375,7 +381,7 @@ impl GraphNet {
                 layers: rest,
                 extra_rows: 0,
             };
-            stack.forward(params, &[], &mut rs.message);
+            stack.forward(params, &[], &mut rs.message, for_adjoint);
             // Sum the messages into their receivers, beside h, as the update's input.
             let m = rs.message.output(rest);
             let mw = rp.update[0].dense.inputs - d;
@@ -394,7 +400,7 @@ impl GraphNet {
                 layers: &rp.update,
                 extra_rows: 0,
             }
-            .forward(params, &[], &mut rs.update);
+            .forward(params, &[], &mut rs.update, for_adjoint);
             let next = rs.update.output(&rp.update);
             let h_next = &mut hs_tail[0];
             h_next.clear();
@@ -421,7 +427,7 @@ impl GraphNet {
             layers: &plan.readout,
             extra_rows: 0,
         }
-        .forward(params, &[], &mut s.readout);
+        .forward(params, &[], &mut s.readout, for_adjoint);
     }
 }
 
@@ -572,7 +578,7 @@ impl Network for GraphNet {
     fn forward_batch(&self, params: &[f64], batch: &Batch, out: &mut Vec<f64>) {
         let plan = self.plan();
         with_scratch(|s| {
-            self.forward_tape(&plan, params, batch, s);
+            self.forward_tape(&plan, params, batch, s, false);
             let o = self.io().outputs;
             out.clear();
             out.resize(batch.len() * o, 0.0);
@@ -594,7 +600,7 @@ impl Network for GraphNet {
     {
         let plan = self.plan();
         with_scratch(|s| {
-            self.forward_tape(&plan, params, batch, s);
+            self.forward_tape(&plan, params, batch, s, true);
             let io = self.io();
             let (f, l, g) = (io.object_features, io.latent, io.globals);
             let o = io.outputs;
@@ -717,11 +723,10 @@ impl Network for GraphNet {
                 kernel::gemm_abt(mw1, d, n_nodes, dpa, h, dw0, 2 * d);
                 kernel::gemm_abt(mw1, d, n_nodes, dpb, h, &mut dw0[d..], 2 * d);
                 let w0 = &params[first.offset..first.offset + w_len];
-                let wt = zeroed(&mut s.wt, d * mw1);
-                kernel::transpose(mw1, d, w0, 2 * d, wt);
-                kernel::gemm(d, n_nodes, mw1, wt, mw1, dpa, dh_prev, true);
-                kernel::transpose(mw1, d, &w0[d..], 2 * d, wt);
-                kernel::gemm(d, n_nodes, mw1, wt, mw1, dpb, dh_prev, true);
+                let wa = kernel::Strided::transposed(w0, 2 * d);
+                kernel::gemm_strided(d, n_nodes, mw1, wa, dpa, dh_prev, true);
+                let wb = kernel::Strided::transposed(&w0[d..], 2 * d);
+                kernel::gemm_strided(d, n_nodes, mw1, wb, dpb, dh_prev, true);
                 std::mem::swap(&mut s.dh, &mut s.dh_prev);
             }
 

@@ -1,23 +1,69 @@
 //! Small dense matrix kernels for the batched layers.
 //!
-//! The products go to `matrixmultiply` (runtime AVX2/FMA dispatch) through one audited unsafe
-//! call; the rest is safe Rust written so that LLVM vectorises it.
+//! The products go to `matrixmultiply` (runtime AVX2/FMA/AVX-512 dispatch) through one audited
+//! unsafe call; the elementwise passes are safe Rust that LLVM vectorises, compiled once per
+//! instruction set by [`multiversion`] and picked at run time.
 //!
 //! All matrices are row-major. Batched activations are stored *feature-major* (`features × n`,
 //! one row per feature, one column per sample/node/edge) so that the long batch dimension is the
 //! contiguous, vectorised one.
 
+use super::activation::Activation;
+use multiversion::multiversion;
+
+/// A matrix operand read through (row, column) strides: element `(i, p)` is `data[i·rs + p·cs]`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Strided<'a> {
+    data: &'a [f64],
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> Strided<'a> {
+    /// A row-major matrix with row stride `ld`.
+    pub fn rows(data: &'a [f64], ld: usize) -> Self {
+        Strided {
+            data,
+            rs: ld,
+            cs: 1,
+        }
+    }
+    /// The transpose of a row-major matrix with row stride `ld`, read in place.
+    pub fn transposed(data: &'a [f64], ld: usize) -> Self {
+        Strided {
+            data,
+            rs: 1,
+            cs: ld,
+        }
+    }
+}
+
 /// `C = A·B` (or `C += A·B` when `accumulate`), with `A` `m × k` (row stride `lda`),
 /// `B` `k × n` and `C` `m × n` both contiguous.
-///
-/// Runs on `matrixmultiply`'s packed kernels, which select AVX2/FMA (or AVX-512 where
-/// available) at run time.
 pub(crate) fn gemm(
     m: usize,
     n: usize,
     k: usize,
     a: &[f64],
     lda: usize,
+    b: &[f64],
+    c: &mut [f64],
+    accumulate: bool,
+) {
+    assert!(lda >= k, "row stride {lda} < k {k}");
+    gemm_strided(m, n, k, Strided::rows(a, lda), b, c, accumulate);
+}
+
+/// `C = A·B` (or `C += A·B` when `accumulate`) for a strided `A` (`m × k`) — e.g. the transpose
+/// of a weight matrix in the adjoint `dX = Wᵀ·dZ`, which the packing GEMM reads in place.
+///
+/// Runs on `matrixmultiply`'s packed kernels, which select AVX2/FMA (or AVX-512 where
+/// available) at run time.
+pub(crate) fn gemm_strided(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided<'_>,
     b: &[f64],
     c: &mut [f64],
     accumulate: bool,
@@ -33,15 +79,45 @@ pub(crate) fn gemm(
         return;
     }
     let b = &b[..k * n];
-    let a = &a[..(m - 1) * lda + k];
-    assert!(lda >= k, "row stride {lda} < k {k}");
     dgemm(
         (m, k, n),
-        (a, lda as isize, 1),
+        (a.data, a.rs as isize, a.cs as isize),
         (b, n as isize, 1),
         if accumulate { 1.0 } else { 0.0 },
         (c, n as isize, 1),
     );
+}
+
+/// One dense layer on a batch: `Y = act(W·X + b·1ᵀ)` with `W` `m × k` (contiguous), `X`
+/// `k × n` and `Y` `m × n`, and — when `derivs` is given — the activation's derivative at each
+/// pre-activation (`m × n`), which the adjoint pass consumes. A forward-only pass leaves
+/// `derivs` out and skips that work.
+pub(crate) fn affine_act(
+    m: usize,
+    n: usize,
+    k: usize,
+    w: &[f64],
+    bias: &[f64],
+    x: &[f64],
+    act: Activation,
+    y: &mut [f64],
+    derivs: Option<&mut [f64]>,
+) {
+    let y = &mut y[..m * n];
+    gemm(m, n, k, w, k, x, y, false);
+    // The bias is added after the product, in the same pass as the activation: one rounded
+    // addition, exactly as when the product is accumulated onto bias-filled rows.
+    match (act, derivs) {
+        (Activation::Relu, Some(d)) => bias_relu_with_mask(&bias[..m], n, y, &mut d[..m * n]),
+        (Activation::Relu, None) => bias_relu(&bias[..m], n, y),
+        (act, derivs) => {
+            add_to_rows(&bias[..m], n, y);
+            match derivs {
+                Some(d) => act.apply_batch(y, &mut d[..m * n]),
+                None => act.apply_in_place(y),
+            }
+        }
+    }
 }
 
 /// `C += A·Bᵀ` with `A` `m × k`, `B` `n × k` (both contiguous) and `C` `m × n` with row stride
@@ -86,6 +162,7 @@ fn dgemm(
     (c, rsc, csc): (&mut [f64], isize, isize),
 ) {
     let extent = |rows: usize, cols: usize, rs: isize, cs: isize| {
+        // Widened before multiplying: no stride product can wrap.
         (rows - 1) * rs as usize + (cols - 1) * cs as usize + 1
     };
     assert!(m > 0 && k > 0 && n > 0);
@@ -126,13 +203,44 @@ pub(crate) fn transpose(rows: usize, cols: usize, src: &[f64], lds: usize, dst: 
     }
 }
 
-/// Sets every row of the `bias.len() × n` matrix `c` to its bias entry.
-pub(crate) fn fill_rows(bias: &[f64], n: usize, c: &mut [f64]) {
+/// Adds each row's bias entry to the `bias.len() × n` matrix `c`.
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn add_to_rows(bias: &[f64], n: usize, c: &mut [f64]) {
     if n == 0 {
         return;
     }
     for (row, &b) in c.chunks_exact_mut(n).zip(bias) {
-        row.fill(b);
+        row.iter_mut().for_each(|v| *v += b);
+    }
+}
+
+/// `c ← max(c + b, 0)` row by row, with the same comparison as `Activation::apply`.
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn bias_relu(bias: &[f64], n: usize, c: &mut [f64]) {
+    if n == 0 {
+        return;
+    }
+    for (row, &b) in c.chunks_exact_mut(n).zip(bias) {
+        for v in row.iter_mut() {
+            let pre = *v + b;
+            *v = if pre > 0.0 { pre } else { 0.0 };
+        }
+    }
+}
+
+/// [`bias_relu`] that also writes the derivative mask `[c + b > 0]` into `d`.
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn bias_relu_with_mask(bias: &[f64], n: usize, c: &mut [f64], d: &mut [f64]) {
+    if n == 0 {
+        return;
+    }
+    for ((row, drow), &b) in c.chunks_exact_mut(n).zip(d.chunks_exact_mut(n)).zip(bias) {
+        for (v, dv) in row.iter_mut().zip(drow.iter_mut()) {
+            let pre = *v + b;
+            let pos = pre > 0.0;
+            *v = if pos { pre } else { 0.0 };
+            *dv = if pos { 1.0 } else { 0.0 };
+        }
     }
 }
 
@@ -227,6 +335,63 @@ mod tests {
                 }
                 // The padding column is untouched.
                 assert_eq!(c[i * ldc + n], c0[i * ldc + n]);
+            }
+        }
+    }
+
+    #[test]
+    fn transposed_operand_is_read_in_place() {
+        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(5);
+        for &(m, n, k) in &[(1, 1, 1), (18, 160, 64), (3, 7, 5), (66, 9, 2)] {
+            // W is k × m row-major; the product uses Wᵀ (m × k) without copying it.
+            let w = rand_vec(&mut rng, k * m);
+            let b = rand_vec(&mut rng, k * n);
+            let mut wt = vec![0.0; m * k];
+            transpose(k, m, &w, m, &mut wt);
+            let want = naive(m, n, k, &wt, k, &b);
+            let mut c = vec![f64::NAN; m * n];
+            gemm_strided(m, n, k, Strided::transposed(&w, m), &b, &mut c, false);
+            for i in 0..m * n {
+                // ≤ 64 products of numbers in [-1, 1]: rounding differences ≪ 1e-12.
+                assert!((c[i] - want[i]).abs() < 1e-12, "{m}×{n}×{k} at {i}");
+            }
+        }
+    }
+
+    /// The fused bias + activation pass gives the generic activation of the pre-activation,
+    /// and the forward-only variant the same values as the one that keeps derivatives.
+    #[test]
+    fn affine_act_matches_the_generic_activation() {
+        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(6);
+        let (m, n, k) = (5, 19, 4);
+        let w = rand_vec(&mut rng, m * k);
+        let bias = rand_vec(&mut rng, m);
+        let x = rand_vec(&mut rng, k * n);
+        let mut pre = naive(m, n, k, &w, k, &x);
+        for i in 0..m {
+            for c in 0..n {
+                pre[i * n + c] += bias[i];
+            }
+        }
+        for act in [
+            Activation::Identity,
+            Activation::Relu,
+            Activation::Tanh,
+            Activation::Softplus,
+            Activation::Sigmoid,
+        ] {
+            let (mut y, mut d) = (vec![0.0; m * n], vec![0.0; m * n]);
+            affine_act(m, n, k, &w, &bias, &x, act, &mut y, Some(&mut d));
+            let mut y_only = vec![0.0; m * n];
+            affine_act(m, n, k, &w, &bias, &x, act, &mut y_only, None);
+            assert_eq!(y, y_only, "{act:?}");
+            for i in 0..m * n {
+                let (v, dv) = act.value_and_derivative(pre[i]);
+                // The pre-activations differ from the naive sum by rounding only (≪ 1e-13).
+                assert!(
+                    (y[i] - v).abs() < 1e-13 && (d[i] - dv).abs() < 1e-13,
+                    "{act:?}"
+                );
             }
         }
     }

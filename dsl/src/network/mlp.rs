@@ -165,7 +165,13 @@ fn with_scratch<T>(f: impl FnOnce(&mut Scratch) -> T) -> T {
 
 impl Mlp {
     /// Batched forward into the scratch tape (feature-major); returns the layers and `n`.
-    fn forward_tape(&self, params: &[f64], batch: &Batch, s: &mut Scratch) -> Vec<Layer> {
+    fn forward_tape(
+        &self,
+        params: &[f64],
+        batch: &Batch,
+        s: &mut Scratch,
+        for_adjoint: bool,
+    ) -> Vec<Layer> {
         let d = self.io();
         let (k, extra, in0) = self.shape();
         let n = batch.len();
@@ -185,7 +191,7 @@ impl Mlp {
             layers: &layers,
             extra_rows: extra,
         }
-        .forward(params, &s.extra, &mut s.tape);
+        .forward(params, &s.extra, &mut s.tape, for_adjoint);
         layers
     }
 }
@@ -291,7 +297,7 @@ impl Network for Mlp {
 
     fn forward_batch(&self, params: &[f64], batch: &Batch, out: &mut Vec<f64>) {
         with_scratch(|s| {
-            let layers = self.forward_tape(params, batch, s);
+            let layers = self.forward_tape(params, batch, s, false);
             let o = self.io().outputs;
             out.clear();
             out.resize(batch.len() * o, 0.0);
@@ -309,7 +315,7 @@ impl Network for Mlp {
             let (k, extra, in0) = self.shape();
             let n = batch.len();
             let o = d.outputs;
-            let layers = self.forward_tape(params, batch, s);
+            let layers = self.forward_tape(params, batch, s, true);
             s.out.clear();
             s.out.resize(n * o, 0.0);
             kernel::transpose(o, n, s.tape.output(&layers), n, &mut s.out);
