@@ -403,26 +403,12 @@ where
     F: Fn(&C::Action) -> Transition + Sync,
 {
     let mut choice = choose(belief, candidates, &transition, plan, entropy)?;
-    let mut order: Vec<usize> = (0..candidates.len()).collect();
-    // Best first; ties by index so the order is deterministic.
-    order.sort_by(|&a, &b| {
-        choice.scores[b]
-            .estimate
-            .total_cmp(&choice.scores[a].estimate)
-            .then(a.cmp(&b))
-    });
-    let refined = order
-        .iter()
-        .take(settings.top)
-        .copied()
-        .collect::<Vec<_>>()
-        .into_par_iter()
-        .map(|i| {
-            let r = refine_action(space, belief, &candidates[i], plan, settings)?;
-            let gain = belief.information(&transition(&r.action), plan, entropy)?;
-            Ok((i, r.action, gain))
-        })
-        .collect::<Result<Vec<_>, DesignError>>()?;
+    let estimates: Vec<f64> = choice.scores.iter().map(|s| s.estimate).collect();
+    let refined = refine_best(&estimates, settings.top, |i| {
+        let r = refine_action(space, belief, &candidates[i], plan, settings)?;
+        let gain = belief.information(&transition(&r.action), plan, entropy)?;
+        Ok::<_, DesignError>((r.action, gain))
+    })?;
     for (i, action, gain) in refined {
         if gain.estimate > choice.gain.estimate {
             choice.index = i;
@@ -432,6 +418,30 @@ where
         }
     }
     Ok(choice)
+}
+
+/// Runs `refine` on the indices of the `top` best `scores` (best first, ties by index so the
+/// order is deterministic), in parallel, and returns `(index, refined action, its value)` in
+/// that order — the shared second stage of [`choose_refined`] and
+/// [`plan_refined`](crate::planning::plan_refined).
+pub(crate) fn refine_best<A, V, E, F>(
+    scores: &[f64],
+    top: usize,
+    refine: F,
+) -> Result<Vec<(usize, A, V)>, E>
+where
+    A: Send,
+    V: Send,
+    E: Send,
+    F: Fn(usize) -> Result<(A, V), E> + Sync,
+{
+    let mut order: Vec<usize> = (0..scores.len()).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+    order.truncate(top);
+    order
+        .into_par_iter()
+        .map(|i| refine(i).map(|(action, value)| (i, action, value)))
+        .collect()
 }
 
 /// The outcome assumed for a pick in greedy batch design: the predictive mean for Gaussian

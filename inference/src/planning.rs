@@ -20,7 +20,7 @@
 
 use crate::acquisition::{AcquisitionError, Belief, Component, GenericTransition, GroupedMixture};
 use crate::design::{
-    Ascent, ContinuousActions, DesignError, RefineSettings, argmax, projected_ascent,
+    Ascent, ContinuousActions, DesignError, RefineSettings, argmax, projected_ascent, refine_best,
 };
 use crate::target::GenericObjective;
 use nalgebra::{DMatrix, SymmetricEigen};
@@ -324,18 +324,11 @@ where
         return Ok(best);
     };
     let quadrature = GaussHermite::new(settings.quadrature_nodes)?;
-    let mut order: Vec<usize> = (0..candidates.len()).collect();
-    order.sort_by(|&a, &b| best.scores[b].total_cmp(&best.scores[a]).then(a.cmp(&b)));
-    order.truncate(refine.top);
-    let refined = order
-        .into_par_iter()
-        .map(|i| {
-            let (action, _) =
-                refine_plan(space, belief, &candidates[i], reward, &quadrature, refine)?;
-            let value = expected_reward(belief, &transition(&action), reward, &quadrature)?;
-            Ok((i, action, value))
-        })
-        .collect::<Result<Vec<_>, DesignError>>()?;
+    let refined = refine_best(&best.scores, refine.top, |i| {
+        let (action, _) = refine_plan(space, belief, &candidates[i], reward, &quadrature, refine)?;
+        let value = expected_reward(belief, &transition(&action), reward, &quadrature)?;
+        Ok::<_, DesignError>((action, value))
+    })?;
     for (i, action, value) in refined {
         if value > best.expected_reward {
             best.index = i;
