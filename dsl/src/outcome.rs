@@ -72,14 +72,14 @@ impl Conditional {
             }
         }
     }
-    /// E[y].
+    /// E\[y\].
     pub fn mean(&self) -> f64 {
         match *self {
             Conditional::Gaussian { mean, .. } => mean,
             Conditional::Bernoulli { p } => p,
         }
     }
-    /// Var[y].
+    /// Var\[y\].
     pub fn variance(&self) -> f64 {
         match *self {
             Conditional::Gaussian { std, .. } => std * std,

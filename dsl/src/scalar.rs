@@ -1,7 +1,7 @@
 //! The scalar every differentiable function is written over.
 //!
 //! A function generic over [`Scalar`] runs with `f64` at no cost, and with num-dual numbers to get
-//! exact derivatives by forward mode. Branch on [`DualNum::re`]-style real parts only
+//! exact derivatives by forward mode. Branch on `re`-style real parts only
 //! (`x.re()`), never on derivative parts.
 
 pub use num_dual::{Dual64, DualNum, DualSVec64, DualStruct};

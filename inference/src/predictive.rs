@@ -79,7 +79,7 @@ pub struct Mixture {
 }
 
 impl Mixture {
-    /// E[y].
+    /// E\[y\].
     pub fn mean(&self) -> f64 {
         self.components
             .iter()
@@ -87,7 +87,7 @@ impl Mixture {
             .map(|(c, w)| w * c.mean())
             .sum()
     }
-    /// Var[y] by the law of total variance.
+    /// Var\[y\] by the law of total variance.
     pub fn variance(&self) -> f64 {
         let mean = self.mean();
         self.components

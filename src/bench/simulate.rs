@@ -28,7 +28,7 @@ fn pass(sim: &ThrowSimulator, inputs: &[(Ball, Throw)]) -> Result<(f64, usize, f
 /// `{"ms_per_throw": x, "throws": n, "threads": 1, "seed", "passes", "steps_per_throw",
 /// "us_per_step", "mean_distance"}`.
 ///
-/// After a warm-up over the first few throws, the `n` throws are simulated [`PASSES`] times
+/// After a warm-up over the first few throws, the `n` throws are simulated `PASSES` times
 /// on the calling thread and the median pass is reported (the simulator is deterministic, so
 /// every pass does identical work). The averages are `null` when `n` is 0, and an `"error"`
 /// field replaces them if a simulation fails.

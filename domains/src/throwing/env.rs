@@ -2,7 +2,7 @@
 //!
 //! An episode is a new ball drawn from the hidden-property setting. Experiments are random
 //! throws; the task is to land the ball at a goal distance, choosing the throw that minimises
-//! the expected squared miss under the posterior predictive, E[(y − g)²] = Var[y] + (E[y] − g)².
+//! the expected squared miss under the posterior predictive, E\[(y − g)²\] = Var\[y\] + (E\[y\] − g)².
 
 use super::model::transition;
 use super::{Ball, HiddenProperties, Throw, ThrowSimulator};

@@ -5,7 +5,7 @@
 //! - [`Ball`] holds the per-ball properties, [`HiddenProperties`] says which of them are latent
 //!   and samples them, [`Throw`] is the action (angle, spin; positive spin is topspin);
 //! - [`ThrowDataset`] generates (in parallel, deterministically), saves and loads data sets;
-//! - [`model`] is the model program, [`env`] the adaptation environment and the goal task.
+//! - [`model`] is the model program, [`env`](mod@env) the adaptation environment and the goal task.
 //!
 //! Free flight away from surfaces and steady rolling on a flat surface are integrated by ofm
 //! with exactly the laws (and, for rolling, the step order) rapier applies; rapier handles every

@@ -2,7 +2,7 @@
 //!
 //! Each distribution is a validated value ([`DiagNormal::new`] returns an error naming the bad
 //! parameter). Capabilities are separate traits — [`Draw`] (with an explicit RNG), [`Entropy`],
-//! [`KlDivergence`] — and log-densities are generic over [`Scalar`] so the same code gives values
+//! [`KlDivergence`] — and log-densities are generic over [`Scalar`](crate::scalar::Scalar) so the same code gives values
 //! (`f64`) and exact derivatives (num-dual).
 
 mod bernoulli;
