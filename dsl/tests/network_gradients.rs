@@ -7,7 +7,8 @@
 use num_dual::{Dual64, DualSVec64};
 use ofm_dsl::network::fallback::vjp_by_forward_mode;
 use ofm_dsl::network::{
-    Activation, Batch, BatchGrads, GraphNet, IoDims, Mlp, Network, ObjectCount, Relation, Sample,
+    Activation, Batch, BatchGrads, GraphNet, IoDims, Mlp, Network, ObjectCount, Precision,
+    Relation, Sample,
 };
 use proptest::prelude::*;
 use rand::rngs::ChaCha8Rng;
@@ -351,6 +352,47 @@ fn throwing_mlp_batched_forward_equals_generic_forward() {
     let b = batch_for(&throwing_dims(), 160, &[1], &mut r);
     // Same products summed in another order: ≈ 1e-15 relative; allow 1e-12.
     assert_batched_forward(&net, &p, &b, 1e-12);
+}
+
+/// An `f32` forward pass agrees with the `f64` one to `f32` rounding, for every activation and
+/// for a batch wider than any kernel tile; the adjoint is unaffected by the setting.
+#[test]
+fn f32_forward_passes_agree_with_f64_to_single_precision() {
+    let mut r = rng(16);
+    for act in [
+        Activation::Relu,
+        Activation::Tanh,
+        Activation::Softplus,
+        Activation::Sigmoid,
+        Activation::Identity,
+    ] {
+        let net = throwing_net(act);
+        let p = params_for(&net, &mut r);
+        let b = batch_for(&throwing_dims(), 333, &[1], &mut r);
+        let single = net.clone().forward_precision(Precision::F32);
+        assert_eq!(single.precision(), Precision::F32);
+        let (mut want, mut got) = (Vec::new(), Vec::new());
+        net.forward_batch(&p, &b, &mut want);
+        single.forward_batch(&p, &b, &mut got);
+        assert_eq!(got.len(), want.len());
+        // The single-precision path really ran: some output carries its rounding.
+        assert!(got.iter().zip(&want).any(|(g, w)| g != w), "{act:?}");
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            // Inputs, weights and every partial sum round at 6e-8 relative; through three
+            // layers of ≤ 66 terms of O(1) values the error stays below 1e-5 of the scale.
+            assert!(
+                (g - w).abs() <= 1e-5 * w.abs().max(1.0),
+                "{act:?} output {i}: {g} vs {w}"
+            );
+        }
+        let cot = uniform(&mut r, want.len(), 1.0);
+        let want = adjoint(&net, &p, &b, &cot);
+        let got = adjoint(&single, &p, &b, &cot);
+        assert_eq!(
+            got.params, want.params,
+            "{act:?}: the adjoint runs in f64 either way"
+        );
+    }
 }
 
 #[test]

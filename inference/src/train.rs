@@ -469,6 +469,8 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         let outcome = self.model.outcome();
         let n_out = net.io().outputs;
         let mut batch = Batch::for_dims(&net.io());
+        // σ of every object, once: the same values the per-sample exponentials would give.
+        let q_std: Vec<f64> = state.q_log_std.iter().map(|s| s.exp()).collect();
         let mut z = Vec::new();
         let mut eps_at = 0;
         for &t in batch_idx {
@@ -478,7 +480,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
                 for &k in objs {
                     for j in 0..d {
                         let i = k * d + j;
-                        z.push(state.q_mean[i] + state.q_log_std[i].exp() * eps[eps_at]);
+                        z.push(state.q_mean[i] + q_std[i] * eps[eps_at]);
                         eps_at += 1;
                     }
                 }
@@ -525,7 +527,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
                         let i = k * d + j;
                         let dz = grads.latents[row_obj * d + j];
                         d_mean[i] += dz;
-                        d_log_std[i] += dz * state.q_log_std[i].exp() * eps[eps_at];
+                        d_log_std[i] += dz * q_std[i] * eps[eps_at];
                         eps_at += 1;
                     }
                     row_obj += 1;

@@ -7,19 +7,11 @@ use ofm_inference::train::{TrainConfig, TrainEngine};
 use rand::{RngExt, SeedableRng};
 use serde_json::{Value, json};
 
-/// The throwing model of DESIGN §5.1: MLP 16 → 64 with ReLU, the 2-d latent re-injected before
-/// every layer, 2 observed inputs, Gaussian head σ = 0.1 + e^s, 10 members.
+/// The shipped throwing model program of DESIGN §5.1 with the paper's 10 members: MLP 16 → 64
+/// with ReLU, the 2-d latent re-injected before every layer, 2 observed inputs, Gaussian head
+/// σ = 0.1 + e^s.
 pub fn throwing_model() -> Model<Mlp, Gaussian> {
-    Model::builder()
-        .objects(Latents::per_object(2))
-        .observed(Features::new(&["angle", "spin"]))
-        .dynamics(Ensemble::of(
-            10,
-            Mlp::new([16, 64]).relu().reinject_latents(),
-        ))
-        .outcome(Gaussian::heteroscedastic().min_scale(0.1))
-        .build()
-        .expect("the throwing model is valid")
+    ofm_domains::throwing::model::throwing_model(10, 0).expect("the throwing model is valid")
 }
 
 /// 1000 random transitions over 20 objects (values do not affect the timing).

@@ -6,7 +6,7 @@
 //! one matrix product whose long, contiguous dimension is the batch.
 
 use super::activation::Activation;
-use super::kernel;
+use super::kernel::{self, Real};
 use crate::scalar::Scalar;
 use rand::{Rng, RngExt};
 use serde::{Deserialize, Serialize};
@@ -128,28 +128,28 @@ pub(crate) struct Layer {
 }
 
 impl Layer {
-    fn params<'a>(&self, all: &'a [f64]) -> &'a [f64] {
+    fn params<'a, T>(&self, all: &'a [T]) -> &'a [T] {
         &all[self.offset..self.offset + self.dense.n_params()]
     }
 }
 
-/// Buffers of one batched pass through a stack of layers, kept for the adjoint and reused
-/// between calls.
+/// Buffers of one batched pass through a stack of layers in `T` (`f64` unless a forward-only
+/// pass runs in `f32`), kept for the adjoint and reused between calls.
 #[derive(Clone, Debug, Default)]
-pub(crate) struct Tape {
+pub(crate) struct Tape<T = f64> {
     /// `xs[l]` is layer `l`'s input (`inputs × n`); `xs[L]` is the stack's output.
-    xs: Vec<Vec<f64>>,
+    xs: Vec<Vec<T>>,
     /// `ds[l]` is the derivative of layer `l`'s activation at its pre-activation.
-    ds: Vec<Vec<f64>>,
-    g: Vec<f64>,
-    gx: Vec<f64>,
+    ds: Vec<Vec<T>>,
+    g: Vec<T>,
+    gx: Vec<T>,
     n: usize,
 }
 
-impl Tape {
+impl<T: Real> Tape<T> {
     /// Sizes the tape for `layers` over `n` columns and returns the input buffer
     /// (`rows × n`, contents unspecified) for the caller to fill.
-    pub fn input(&mut self, layers: &[Layer], rows: usize, n: usize) -> &mut [f64] {
+    pub fn input(&mut self, layers: &[Layer], rows: usize, n: usize) -> &mut [T] {
         let count = layers.len() + 1;
         if self.xs.len() < count {
             self.xs.resize_with(count, Vec::new);
@@ -159,12 +159,12 @@ impl Tape {
         }
         self.n = n;
         let x = &mut self.xs[0];
-        x.resize(rows * n, 0.0);
+        x.resize(rows * n, T::ZERO);
         &mut x[..rows * n]
     }
 
     /// The stack's output after [`Stack::forward`] (`outputs × n`).
-    pub fn output<'a>(&'a self, layers: &[Layer]) -> &'a [f64] {
+    pub fn output<'a>(&'a self, layers: &[Layer]) -> &'a [T] {
         &self.xs[layers.len()]
     }
 }
@@ -180,7 +180,13 @@ impl Stack<'_> {
     /// Runs the stack on the input already in `tape` (see [`Tape::input`]); `extra` is
     /// `extra_rows × n` (empty when `extra_rows == 0`). With `for_adjoint` the activations'
     /// derivatives are kept for [`backward`](Stack::backward); a forward-only pass skips them.
-    pub fn forward(&self, params: &[f64], extra: &[f64], tape: &mut Tape, for_adjoint: bool) {
+    pub fn forward<T: Real>(
+        &self,
+        params: &[T],
+        extra: &[T],
+        tape: &mut Tape<T>,
+        for_adjoint: bool,
+    ) {
         let n = tape.n;
         let last = self.layers.len();
         for (l, layer) in self.layers.iter().enumerate() {
@@ -189,11 +195,11 @@ impl Stack<'_> {
             let x = &head[l][..in_w * n];
             let y = &mut tail[0];
             let extra_here = if l + 1 < last { self.extra_rows } else { 0 };
-            y.resize((out_w + extra_here) * n, 0.0);
+            y.resize((out_w + extra_here) * n, T::ZERO);
             let (y_main, y_extra) = y.split_at_mut(out_w * n);
             let d = &mut tape.ds[l];
             let keep = for_adjoint && layer.act != Activation::Identity;
-            d.resize(if keep { out_w * n } else { 0 }, 0.0);
+            d.resize(if keep { out_w * n } else { 0 }, T::ZERO);
             let lp = layer.params(params);
             kernel::affine_act(
                 out_w,

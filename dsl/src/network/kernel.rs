@@ -1,8 +1,12 @@
 //! Small dense matrix kernels for the batched layers.
 //!
-//! The products go to `matrixmultiply` (runtime AVX2/FMA/AVX-512 dispatch) through one audited
-//! unsafe call; the elementwise passes are safe Rust that LLVM vectorises, compiled once per
-//! instruction set by [`multiversion`] and picked at run time.
+//! The products go to `matrixmultiply` (runtime AVX2/FMA/AVX-512 dispatch) through two audited
+//! unsafe calls (its `dgemm` and `sgemm`); the elementwise passes are safe Rust that LLVM
+//! vectorises, compiled once per instruction set by [`multiversion`] and picked at run time.
+//!
+//! Everything is generic over [`Real`]: `f64` for every pass with gradients, and `f32` for
+//! forward passes of networks that opt into it (see
+//! [`Precision`](super::Precision)), which halves the work per multiply–add.
 //!
 //! All matrices are row-major. Batched activations are stored *feature-major* (`features × n`,
 //! one row per feature, one column per sample/node/edge) so that the long batch dimension is the
@@ -10,18 +14,153 @@
 
 use super::activation::Activation;
 use multiversion::multiversion;
+use std::fmt::Debug;
+use std::ops::{Add, AddAssign};
+
+/// A floating-point type the batched kernels run in (`f64` or `f32`).
+pub(crate) trait Real:
+    Copy + Default + Debug + PartialOrd + Add<Output = Self> + AddAssign + Send + Sync + 'static
+{
+    /// 0 and 1.
+    const ZERO: Self;
+    /// 1.
+    const ONE: Self;
+    /// The nearest value of this type.
+    fn from_f64(v: f64) -> Self;
+    /// The exact `f64` value.
+    fn to_f64(self) -> f64;
+    /// `C ← A·B + β·C` with β = 1 when `accumulate`, else 0, on matrixmultiply's kernels.
+    fn packed_gemm(
+        dims: (usize, usize, usize),
+        a: (&[Self], isize, isize),
+        b: (&[Self], isize, isize),
+        accumulate: bool,
+        c: (&mut [Self], isize, isize),
+    );
+}
+
+/// Checks that every element a `C ← A·B + β·C` of these shapes and strides reads or writes lies
+/// inside its slice, with overflow-checked index arithmetic.
+fn check_operands<T>(
+    (m, k, n): (usize, usize, usize),
+    (a, rsa, csa): (&[T], isize, isize),
+    (b, rsb, csb): (&[T], isize, isize),
+    (c, rsc, csc): (&[T], isize, isize),
+) {
+    // The largest index a rows × cols operand touches, plus one.
+    let extent = |rows: usize, cols: usize, rs: isize, cs: isize| -> usize {
+        let far = |count: usize, stride: isize| {
+            (count - 1)
+                .checked_mul(usize::try_from(stride).expect("positive stride"))
+                .expect("operand extent overflows")
+        };
+        far(rows, rs)
+            .checked_add(far(cols, cs))
+            .and_then(|e| e.checked_add(1))
+            .expect("operand extent overflows")
+    };
+    assert!(m > 0 && k > 0 && n > 0);
+    assert!([rsa, csa, rsb, csb, rsc, csc].iter().all(|&s| s >= 1));
+    assert!(a.len() >= extent(m, k, rsa, csa), "A too short");
+    assert!(b.len() >= extent(k, n, rsb, csb), "B too short");
+    assert!(c.len() >= extent(m, n, rsc, csc), "C too short");
+}
+
+impl Real for f64 {
+    const ZERO: f64 = 0.0;
+    const ONE: f64 = 1.0;
+    fn from_f64(v: f64) -> f64 {
+        v
+    }
+    fn to_f64(self) -> f64 {
+        self
+    }
+    /// One of the two unsafe calls of the workspace.
+    #[allow(unsafe_code)]
+    fn packed_gemm(
+        (m, k, n): (usize, usize, usize),
+        (a, rsa, csa): (&[f64], isize, isize),
+        (b, rsb, csb): (&[f64], isize, isize),
+        accumulate: bool,
+        (c, rsc, csc): (&mut [f64], isize, isize),
+    ) {
+        check_operands((m, k, n), (a, rsa, csa), (b, rsb, csb), (c, rsc, csc));
+        // SAFETY: `check_operands` bounds every element matrixmultiply reads (A: m × k,
+        // B: k × n) or writes (C: m × n) by the lengths of the borrowed slices; C is borrowed
+        // mutably, so it aliases neither A nor B.
+        unsafe {
+            matrixmultiply::dgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                rsa,
+                csa,
+                b.as_ptr(),
+                rsb,
+                csb,
+                if accumulate { 1.0 } else { 0.0 },
+                c.as_mut_ptr(),
+                rsc,
+                csc,
+            );
+        }
+    }
+}
+
+impl Real for f32 {
+    const ZERO: f32 = 0.0;
+    const ONE: f32 = 1.0;
+    fn from_f64(v: f64) -> f32 {
+        v as f32
+    }
+    fn to_f64(self) -> f64 {
+        f64::from(self)
+    }
+    /// The other unsafe call of the workspace (same contract as the `f64` one).
+    #[allow(unsafe_code)]
+    fn packed_gemm(
+        (m, k, n): (usize, usize, usize),
+        (a, rsa, csa): (&[f32], isize, isize),
+        (b, rsb, csb): (&[f32], isize, isize),
+        accumulate: bool,
+        (c, rsc, csc): (&mut [f32], isize, isize),
+    ) {
+        check_operands((m, k, n), (a, rsa, csa), (b, rsb, csb), (c, rsc, csc));
+        // SAFETY: as for `f64` above.
+        unsafe {
+            matrixmultiply::sgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                rsa,
+                csa,
+                b.as_ptr(),
+                rsb,
+                csb,
+                if accumulate { 1.0 } else { 0.0 },
+                c.as_mut_ptr(),
+                rsc,
+                csc,
+            );
+        }
+    }
+}
 
 /// A matrix operand read through (row, column) strides: element `(i, p)` is `data[i·rs + p·cs]`.
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct Strided<'a> {
-    data: &'a [f64],
+pub(crate) struct Strided<'a, T = f64> {
+    data: &'a [T],
     rs: usize,
     cs: usize,
 }
 
-impl<'a> Strided<'a> {
+impl<'a, T> Strided<'a, T> {
     /// A row-major matrix with row stride `ld`.
-    pub fn rows(data: &'a [f64], ld: usize) -> Self {
+    pub fn rows(data: &'a [T], ld: usize) -> Self {
         Strided {
             data,
             rs: ld,
@@ -29,7 +168,7 @@ impl<'a> Strided<'a> {
         }
     }
     /// The transpose of a row-major matrix with row stride `ld`, read in place.
-    pub fn transposed(data: &'a [f64], ld: usize) -> Self {
+    pub fn transposed(data: &'a [T], ld: usize) -> Self {
         Strided {
             data,
             rs: 1,
@@ -40,14 +179,14 @@ impl<'a> Strided<'a> {
 
 /// `C = A·B` (or `C += A·B` when `accumulate`), with `A` `m × k` (row stride `lda`),
 /// `B` `k × n` and `C` `m × n` both contiguous.
-pub(crate) fn gemm(
+pub(crate) fn gemm<T: Real>(
     m: usize,
     n: usize,
     k: usize,
-    a: &[f64],
+    a: &[T],
     lda: usize,
-    b: &[f64],
-    c: &mut [f64],
+    b: &[T],
+    c: &mut [T],
     accumulate: bool,
 ) {
     assert!(lda >= k, "row stride {lda} < k {k}");
@@ -59,13 +198,13 @@ pub(crate) fn gemm(
 ///
 /// Runs on `matrixmultiply`'s packed kernels, which select AVX2/FMA (or AVX-512 where
 /// available) at run time.
-pub(crate) fn gemm_strided(
+pub(crate) fn gemm_strided<T: Real>(
     m: usize,
     n: usize,
     k: usize,
-    a: Strided<'_>,
-    b: &[f64],
-    c: &mut [f64],
+    a: Strided<'_, T>,
+    b: &[T],
+    c: &mut [T],
     accumulate: bool,
 ) {
     if m == 0 || n == 0 {
@@ -74,17 +213,18 @@ pub(crate) fn gemm_strided(
     let c = &mut c[..m * n];
     if k == 0 {
         if !accumulate {
-            c.fill(0.0);
+            c.fill(T::ZERO);
         }
         return;
     }
     let b = &b[..k * n];
-    dgemm(
+    let stride = |s: usize| isize::try_from(s).expect("stride fits isize");
+    T::packed_gemm(
         (m, k, n),
-        (a.data, a.rs as isize, a.cs as isize),
-        (b, n as isize, 1),
-        if accumulate { 1.0 } else { 0.0 },
-        (c, n as isize, 1),
+        (a.data, stride(a.rs), stride(a.cs)),
+        (b, stride(n), 1),
+        accumulate,
+        (c, stride(n), 1),
     );
 }
 
@@ -92,16 +232,16 @@ pub(crate) fn gemm_strided(
 /// `k × n` and `Y` `m × n`, and — when `derivs` is given — the activation's derivative at each
 /// pre-activation (`m × n`), which the adjoint pass consumes. A forward-only pass leaves
 /// `derivs` out and skips that work.
-pub(crate) fn affine_act(
+pub(crate) fn affine_act<T: Real>(
     m: usize,
     n: usize,
     k: usize,
-    w: &[f64],
-    bias: &[f64],
-    x: &[f64],
+    w: &[T],
+    bias: &[T],
+    x: &[T],
     act: Activation,
-    y: &mut [f64],
-    derivs: Option<&mut [f64]>,
+    y: &mut [T],
+    derivs: Option<&mut [T]>,
 ) {
     let y = &mut y[..m * n];
     gemm(m, n, k, w, k, x, y, false);
@@ -113,8 +253,8 @@ pub(crate) fn affine_act(
         (act, derivs) => {
             add_to_rows(&bias[..m], n, y);
             match derivs {
-                Some(d) => act.apply_batch(y, &mut d[..m * n]),
-                None => act.apply_in_place(y),
+                Some(d) => activate_with_derivative(act, y, &mut d[..m * n]),
+                None => activate(act, y),
             }
         }
     }
@@ -138,74 +278,41 @@ pub(crate) fn gemm_abt(
     let a = &a[..m * k];
     let b = &b[..n * k];
     let c = &mut c[..(m - 1) * ldc + n];
+    let stride = |s: usize| isize::try_from(s).expect("stride fits isize");
     // Bᵀ is B read with row stride 1 and column stride k.
-    dgemm(
+    f64::packed_gemm(
         (m, k, n),
-        (a, k as isize, 1),
-        (b, 1, k as isize),
-        1.0,
-        (c, ldc as isize, 1),
+        (a, stride(k), 1),
+        (b, 1, stride(k)),
+        true,
+        (c, stride(ldc), 1),
     );
-}
-
-/// The one unsafe call of the workspace: `C ← A·B + β·C` through `matrixmultiply::dgemm`.
-///
-/// Every operand is a slice with its (row, column) strides, all non-negative; the callers above
-/// cut each slice to exactly the extent its shape and strides address, so the checks here
-/// guarantee that no index outside a slice is formed.
-#[allow(unsafe_code)]
-fn dgemm(
-    (m, k, n): (usize, usize, usize),
-    (a, rsa, csa): (&[f64], isize, isize),
-    (b, rsb, csb): (&[f64], isize, isize),
-    beta: f64,
-    (c, rsc, csc): (&mut [f64], isize, isize),
-) {
-    let extent = |rows: usize, cols: usize, rs: isize, cs: isize| {
-        // Widened before multiplying: no stride product can wrap.
-        (rows - 1) * rs as usize + (cols - 1) * cs as usize + 1
-    };
-    assert!(m > 0 && k > 0 && n > 0);
-    assert!([rsa, csa, rsb, csb, rsc, csc].iter().all(|&s| s >= 1));
-    assert!(a.len() >= extent(m, k, rsa, csa), "A too short");
-    assert!(b.len() >= extent(k, n, rsb, csb), "B too short");
-    assert!(c.len() >= extent(m, n, rsc, csc), "C too short");
-    // SAFETY: the asserts above bound every element matrixmultiply reads (A: m × k, B: k × n)
-    // or writes (C: m × n) by the lengths of the borrowed slices; C is borrowed mutably, so it
-    // aliases neither A nor B.
-    unsafe {
-        matrixmultiply::dgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            rsa,
-            csa,
-            b.as_ptr(),
-            rsb,
-            csb,
-            beta,
-            c.as_mut_ptr(),
-            rsc,
-            csc,
-        );
-    }
 }
 
 /// `dst[c][r] = src[r * lds + c]` for an `rows × cols` block of `src`; `dst` is `cols × rows`.
 pub(crate) fn transpose(rows: usize, cols: usize, src: &[f64], lds: usize, dst: &mut [f64]) {
+    transpose_convert(rows, cols, src, lds, dst);
+}
+
+/// [`transpose`] between element types (rounding to the nearest value of the destination's).
+pub(crate) fn transpose_convert<S: Real, T: Real>(
+    rows: usize,
+    cols: usize,
+    src: &[S],
+    lds: usize,
+    dst: &mut [T],
+) {
     for r in 0..rows {
         let s = &src[r * lds..r * lds + cols];
         for (c, &v) in s.iter().enumerate() {
-            dst[c * rows + r] = v;
+            dst[c * rows + r] = T::from_f64(v.to_f64());
         }
     }
 }
 
 /// Adds each row's bias entry to the `bias.len() × n` matrix `c`.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn add_to_rows(bias: &[f64], n: usize, c: &mut [f64]) {
+fn add_to_rows<T: Real>(bias: &[T], n: usize, c: &mut [T]) {
     if n == 0 {
         return;
     }
@@ -216,30 +323,56 @@ fn add_to_rows(bias: &[f64], n: usize, c: &mut [f64]) {
 
 /// `c ← max(c + b, 0)` row by row, with the same comparison as `Activation::apply`.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn bias_relu(bias: &[f64], n: usize, c: &mut [f64]) {
+fn bias_relu<T: Real>(bias: &[T], n: usize, c: &mut [T]) {
     if n == 0 {
         return;
     }
     for (row, &b) in c.chunks_exact_mut(n).zip(bias) {
         for v in row.iter_mut() {
             let pre = *v + b;
-            *v = if pre > 0.0 { pre } else { 0.0 };
+            *v = if pre > T::ZERO { pre } else { T::ZERO };
         }
     }
 }
 
 /// [`bias_relu`] that also writes the derivative mask `[c + b > 0]` into `d`.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn bias_relu_with_mask(bias: &[f64], n: usize, c: &mut [f64], d: &mut [f64]) {
+fn bias_relu_with_mask<T: Real>(bias: &[T], n: usize, c: &mut [T], d: &mut [T]) {
     if n == 0 {
         return;
     }
     for ((row, drow), &b) in c.chunks_exact_mut(n).zip(d.chunks_exact_mut(n)).zip(bias) {
         for (v, dv) in row.iter_mut().zip(drow.iter_mut()) {
             let pre = *v + b;
-            let pos = pre > 0.0;
-            *v = if pos { pre } else { 0.0 };
-            *dv = if pos { 1.0 } else { 0.0 };
+            let pos = pre > T::ZERO;
+            *v = if pos { pre } else { T::ZERO };
+            *dv = if pos { T::ONE } else { T::ZERO };
+        }
+    }
+}
+
+/// The activation in place; the smooth ones evaluate the `f64` function and round (exact for
+/// `f64`, where this is [`Activation::apply_in_place`]).
+fn activate<T: Real>(act: Activation, y: &mut [T]) {
+    match act {
+        Activation::Identity => {}
+        Activation::Relu => bias_relu(&[T::ZERO], y.len(), y),
+        smooth => y
+            .iter_mut()
+            .for_each(|v| *v = T::from_f64(smooth.apply(v.to_f64()))),
+    }
+}
+
+/// The activation in place with its derivative in `d` (as [`Activation::apply_batch`]).
+fn activate_with_derivative<T: Real>(act: Activation, y: &mut [T], d: &mut [T]) {
+    match act {
+        Activation::Identity => d.fill(T::ONE),
+        Activation::Relu => bias_relu_with_mask(&[T::ZERO], y.len(), y, d),
+        smooth => {
+            for (v, dv) in y.iter_mut().zip(d.iter_mut()) {
+                let (value, slope) = smooth.value_and_derivative(v.to_f64());
+                (*v, *dv) = (T::from_f64(value), T::from_f64(slope));
+            }
         }
     }
 }

@@ -3,8 +3,10 @@
 
 use super::activation::Activation;
 use super::dense::{Dense, Layer, Stack, Tape};
-use super::kernel;
-use super::{Batch, BatchGrads, BindError, IoDims, Network, ObjectCount, ParamLayout, Sample};
+use super::kernel::{self, Real};
+use super::{
+    Batch, BatchGrads, BindError, IoDims, Network, ObjectCount, ParamLayout, Precision, Sample,
+};
 use crate::scalar::Scalar;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -40,6 +42,9 @@ pub struct Mlp {
     activation: Activation,
     #[serde(default)]
     reinject_latents: bool,
+    /// Precision of forward-only passes.
+    #[serde(default)]
+    forward_precision: Precision,
     /// The model's dimensions, once bound.
     #[serde(default)]
     dims: Option<IoDims>,
@@ -53,8 +58,23 @@ impl Mlp {
             hidden: hidden.into_iter().collect(),
             activation: Activation::Relu,
             reinject_latents: false,
+            forward_precision: Precision::F64,
             dims: None,
         }
+    }
+
+    /// Sets the precision of forward-only passes (default [`Precision::F64`]); passes with
+    /// gradients always run in `f64`.
+    pub fn forward_precision(self, forward_precision: Precision) -> Self {
+        Mlp {
+            forward_precision,
+            ..self
+        }
+    }
+
+    /// The precision of forward-only passes.
+    pub fn precision(&self) -> Precision {
+        self.forward_precision
     }
 
     /// Sets the hidden layers' activation.
@@ -143,6 +163,10 @@ impl Mlp {
 struct Scratch {
     tape: Tape,
     extra: Vec<f64>,
+    /// The `f32` forward pass's tape, re-injected rows and parameters.
+    tape32: Tape<f32>,
+    extra32: Vec<f32>,
+    params32: Vec<f32>,
     out: Vec<f64>,
     dout: Vec<f64>,
     g: Vec<f64>,
@@ -164,12 +188,14 @@ fn with_scratch<T>(f: impl FnOnce(&mut Scratch) -> T) -> T {
 }
 
 impl Mlp {
-    /// Batched forward into the scratch tape (feature-major); returns the layers and `n`.
-    fn forward_tape(
+    /// Batched forward into `tape` (feature-major, in `T`); `extra` receives the re-injected
+    /// rows. Returns the layers.
+    fn forward_tape<T: Real>(
         &self,
-        params: &[f64],
+        params: &[T],
         batch: &Batch,
-        s: &mut Scratch,
+        tape: &mut Tape<T>,
+        extra_rows: &mut Vec<T>,
         for_adjoint: bool,
     ) -> Vec<Layer> {
         let d = self.io();
@@ -179,26 +205,26 @@ impl Mlp {
         debug_assert_eq!(batch.total_objects(), n * k, "Mlp batch object count");
         let layers = self.layers();
         let (g, kf, kl) = (d.globals, k * d.object_features, k * d.latent);
-        let x0 = s.tape.input(&layers, in0, n);
+        let x0 = tape.input(&layers, in0, n);
         transpose_into(n, g, &batch.globals, &mut x0[..g * n]);
         transpose_into(n, kf, &batch.objects, &mut x0[g * n..(g + kf) * n]);
         transpose_into(n, kl, &batch.latents, &mut x0[(g + kf) * n..in0 * n]);
-        s.extra.clear();
+        extra_rows.clear();
         if extra > 0 {
-            s.extra.extend_from_slice(&x0[(g + kf) * n..in0 * n]);
+            extra_rows.extend_from_slice(&x0[(g + kf) * n..in0 * n]);
         }
         Stack {
             layers: &layers,
             extra_rows: extra,
         }
-        .forward(params, &s.extra, &mut s.tape, for_adjoint);
+        .forward(params, extra_rows, tape, for_adjoint);
         layers
     }
 }
 
 /// Writes the sample-major `n × w` matrix `src` feature-major (`w × n`) into `dst`.
-fn transpose_into(n: usize, w: usize, src: &[f64], dst: &mut [f64]) {
-    kernel::transpose(n, w, src, w, dst);
+fn transpose_into<T: Real>(n: usize, w: usize, src: &[f64], dst: &mut [T]) {
+    kernel::transpose_convert(n, w, src, w, dst);
 }
 
 impl Network for Mlp {
@@ -297,11 +323,23 @@ impl Network for Mlp {
 
     fn forward_batch(&self, params: &[f64], batch: &Batch, out: &mut Vec<f64>) {
         with_scratch(|s| {
-            let layers = self.forward_tape(params, batch, s, false);
             let o = self.io().outputs;
             out.clear();
             out.resize(batch.len() * o, 0.0);
-            kernel::transpose(o, batch.len(), s.tape.output(&layers), batch.len(), out);
+            match self.forward_precision {
+                Precision::F64 => {
+                    let layers = self.forward_tape(params, batch, &mut s.tape, &mut s.extra, false);
+                    kernel::transpose(o, batch.len(), s.tape.output(&layers), batch.len(), out);
+                }
+                Precision::F32 => {
+                    s.params32.clear();
+                    s.params32.extend(params.iter().map(|&v| v as f32));
+                    let layers =
+                        self.forward_tape(&s.params32, batch, &mut s.tape32, &mut s.extra32, false);
+                    let y = s.tape32.output(&layers);
+                    kernel::transpose_convert(o, batch.len(), y, batch.len(), out);
+                }
+            }
         });
     }
 
@@ -315,7 +353,7 @@ impl Network for Mlp {
             let (k, extra, in0) = self.shape();
             let n = batch.len();
             let o = d.outputs;
-            let layers = self.forward_tape(params, batch, s, true);
+            let layers = self.forward_tape(params, batch, &mut s.tape, &mut s.extra, true);
             s.out.clear();
             s.out.resize(n * o, 0.0);
             kernel::transpose(o, n, s.tape.output(&layers), n, &mut s.out);
