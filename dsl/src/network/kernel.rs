@@ -66,89 +66,56 @@ fn check_operands<T>(
     assert!(c.len() >= extent(m, n, rsc, csc), "C too short");
 }
 
-impl Real for f64 {
-    const ZERO: f64 = 0.0;
-    const ONE: f64 = 1.0;
-    fn from_f64(v: f64) -> f64 {
-        v
-    }
-    fn to_f64(self) -> f64 {
-        self
-    }
-    /// One of the two unsafe calls of the workspace.
-    #[allow(unsafe_code)]
-    fn packed_gemm(
-        (m, k, n): (usize, usize, usize),
-        (a, rsa, csa): (&[f64], isize, isize),
-        (b, rsb, csb): (&[f64], isize, isize),
-        accumulate: bool,
-        (c, rsc, csc): (&mut [f64], isize, isize),
-    ) {
-        check_operands((m, k, n), (a, rsa, csa), (b, rsb, csb), (c, rsc, csc));
-        // SAFETY: `check_operands` bounds every element matrixmultiply reads (A: m × k,
-        // B: k × n) or writes (C: m × n) by the lengths of the borrowed slices; C is borrowed
-        // mutably, so it aliases neither A nor B.
-        unsafe {
-            matrixmultiply::dgemm(
-                m,
-                k,
-                n,
-                1.0,
-                a.as_ptr(),
-                rsa,
-                csa,
-                b.as_ptr(),
-                rsb,
-                csb,
-                if accumulate { 1.0 } else { 0.0 },
-                c.as_mut_ptr(),
-                rsc,
-                csc,
-            );
+/// `Real` for a float type whose packed product is `matrixmultiply::$gemm`.
+macro_rules! impl_real {
+    ($t:ty, $gemm:ident) => {
+        impl Real for $t {
+            const ZERO: $t = 0.0;
+            const ONE: $t = 1.0;
+            fn from_f64(v: f64) -> $t {
+                v as $t
+            }
+            fn to_f64(self) -> f64 {
+                f64::from(self)
+            }
+            /// One of the workspace's two unsafe calls (`dgemm` and `sgemm`, written once here).
+            #[allow(unsafe_code)]
+            fn packed_gemm(
+                (m, k, n): (usize, usize, usize),
+                (a, rsa, csa): (&[$t], isize, isize),
+                (b, rsb, csb): (&[$t], isize, isize),
+                accumulate: bool,
+                (c, rsc, csc): (&mut [$t], isize, isize),
+            ) {
+                check_operands((m, k, n), (a, rsa, csa), (b, rsb, csb), (c, rsc, csc));
+                // SAFETY: `check_operands` bounds every element matrixmultiply reads (A: m × k,
+                // B: k × n) or writes (C: m × n) by the lengths of the borrowed slices; C is
+                // borrowed mutably, so it aliases neither A nor B.
+                unsafe {
+                    matrixmultiply::$gemm(
+                        m,
+                        k,
+                        n,
+                        1.0,
+                        a.as_ptr(),
+                        rsa,
+                        csa,
+                        b.as_ptr(),
+                        rsb,
+                        csb,
+                        if accumulate { 1.0 } else { 0.0 },
+                        c.as_mut_ptr(),
+                        rsc,
+                        csc,
+                    );
+                }
+            }
         }
-    }
+    };
 }
 
-impl Real for f32 {
-    const ZERO: f32 = 0.0;
-    const ONE: f32 = 1.0;
-    fn from_f64(v: f64) -> f32 {
-        v as f32
-    }
-    fn to_f64(self) -> f64 {
-        f64::from(self)
-    }
-    /// The other unsafe call of the workspace (same contract as the `f64` one).
-    #[allow(unsafe_code)]
-    fn packed_gemm(
-        (m, k, n): (usize, usize, usize),
-        (a, rsa, csa): (&[f32], isize, isize),
-        (b, rsb, csb): (&[f32], isize, isize),
-        accumulate: bool,
-        (c, rsc, csc): (&mut [f32], isize, isize),
-    ) {
-        check_operands((m, k, n), (a, rsa, csa), (b, rsb, csb), (c, rsc, csc));
-        // SAFETY: as for `f64` above.
-        unsafe {
-            matrixmultiply::sgemm(
-                m,
-                k,
-                n,
-                1.0,
-                a.as_ptr(),
-                rsa,
-                csa,
-                b.as_ptr(),
-                rsb,
-                csb,
-                if accumulate { 1.0 } else { 0.0 },
-                c.as_mut_ptr(),
-                rsc,
-                csc,
-            );
-        }
-    }
-}
+impl_real!(f64, dgemm);
+impl_real!(f32, sgemm);
 
 /// A matrix operand read through (row, column) strides: element `(i, p)` is `data[i·rs + p·cs]`.
 #[derive(Clone, Copy, Debug)]
