@@ -19,7 +19,7 @@
 //! | `features.transition` (names) | `Features::with_globals` | none |
 //! | `features.object` (names) | `Features::per_object` | none |
 //! | `features.objects.{exactly \| min, max}` | `Features::objects(ObjectCount)` | exactly 1 |
-//! | `network.kind = "mlp"`: `hidden`, `activation`, `reinject_latents` | `Mlp::new(hidden)…` | relu, false |
+//! | `network.kind = "mlp"`: `hidden`, `activation`, `reinject_latents`, `forward_precision` | `Mlp::new(hidden)…` | relu, false, f64 |
 //! | `network.kind = "graph"`: `width`, `rounds`, `relation`, `message_layers` or `message_widths`, `update_widths`, `readout_widths`, `activation` | `GraphNet::new(width)…` | 1 round, above_to_below, 3 message layers, relu |
 //! | `ensemble` | `Ensemble::of(ensemble, net)` | required |
 //! | `outcome.likelihood = "gaussian"`: `scale` = `"heteroscedastic"` (`min_scale`) or `"fixed"` (`sigma`) | `Gaussian::heteroscedastic().min_scale(…)` / `Gaussian::fixed(…)` | heteroscedastic, 0.1 |
@@ -54,6 +54,7 @@
 
 use super::{ByodError, decode, parse_json, read_bytes, typed};
 use ofm_dsl::model::{BuildError, Features, Latents, Model, Prior};
+use ofm_dsl::network::Precision;
 use ofm_dsl::network::activation::Activation;
 use ofm_dsl::network::architecture::Architecture;
 use ofm_dsl::network::ensemble::Ensemble;
@@ -185,6 +186,10 @@ pub struct NetworkSpec {
     /// MLP: concatenate the latents to the input of every layer.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reinject_latents: Option<bool>,
+    /// MLP: precision of forward-only passes, `f64` (default) or `f32` (about twice as fast;
+    /// gradients stay `f64`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub forward_precision: Option<Precision>,
     /// Graph: the width of every layer. Required for a graph network.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub width: Option<usize>,
@@ -326,7 +331,9 @@ impl Spec {
                     )
                 })?;
                 check_widths(origin, "network.hidden", hidden)?;
-                let mut mlp = Mlp::new(hidden.iter().copied()).activation(activation);
+                let mut mlp = Mlp::new(hidden.iter().copied())
+                    .activation(activation)
+                    .forward_precision(n.forward_precision.unwrap_or_default());
                 if n.reinject_latents.unwrap_or(false) {
                     mlp = mlp.reinject_latents();
                 }
@@ -335,6 +342,7 @@ impl Spec {
             NetworkKind::Graph => {
                 not_for("hidden", n.hidden.is_some())?;
                 not_for("reinject_latents", n.reinject_latents.is_some())?;
+                not_for("forward_precision", n.forward_precision.is_some())?;
                 let width = n.width.ok_or_else(|| {
                     ByodError::field(
                         origin,
@@ -753,6 +761,18 @@ mod tests {
         // The round trip through JSON is the identity.
         let again = parse(&spec.to_json_pretty()).unwrap();
         assert_eq!(again, spec);
+        let precision = |net: &Architecture| match net {
+            Architecture::Mlp(mlp) => mlp.precision(),
+            other => panic!("not an MLP: {other:?}"),
+        };
+        assert_eq!(precision(model.net()), Precision::F64);
+        let single = parse(&THROWING.replace(
+            "\"reinject_latents\": true",
+            "\"reinject_latents\": true, \"forward_precision\": \"f32\"",
+        ))
+        .unwrap();
+        let model = single.build(Path::new("spec.json")).unwrap();
+        assert_eq!(precision(model.net()), Precision::F32);
     }
 
     #[test]
@@ -813,6 +833,13 @@ mod tests {
                 "network",
             ),
             (THROWING.replace("\"dim\": 2", "\"dim\": -2"), "latents.dim"),
+            (
+                THROWING.replace(
+                    "\"reinject_latents\": true",
+                    "\"forward_precision\": \"f16\"",
+                ),
+                "network.forward_precision",
+            ),
         ];
         for (text, field) in cases {
             let e = parse(&text).unwrap_err();
