@@ -662,6 +662,8 @@ fn to_result<A: Serialize>(
         values,
         actions,
         outcomes,
+        falls: Vec::new(),
+        executions: 0,
     })
 }
 
@@ -757,9 +759,18 @@ fn stacking_run(
         grid: s.grid,
         executions: s.executions,
     };
+    // The metric is the mean regret; the falls among the executed test towers are recorded
+    // beside it (a regret of 1 is not a fall: a cautious plan that stands flush has regret 1).
+    let mut falls: Vec<usize> = Vec::with_capacity(config.budget + 1);
+    let mut executions = 0;
     let metric = |env: &mut StackingEnv,
                   belief: &ofm_inference::acquisition::Belief<'_, GraphNet, Bernoulli>,
-                  rng: &mut ChaCha8Rng| task.regret(env, belief, rng);
+                  rng: &mut ChaCha8Rng| {
+        let out = task.evaluate(env, belief, rng)?;
+        falls.push(out.falls);
+        executions = out.executions;
+        Ok(out.regret)
+    };
     let latent_learner = |model| {
         LatentLearner::new(
             model,
@@ -794,5 +805,15 @@ fn stacking_run(
     } else {
         Figure::Fig2Stacking
     };
-    to_result(figure, strategy, run, run_seed, report)
+    let mut result = to_result(figure, strategy, run, run_seed, report)?;
+    if falls.len() != result.values.len() {
+        return Err(ReproduceError::Experiment(format!(
+            "stacking run {run}: {} fall records for {} metric values",
+            falls.len(),
+            result.values.len()
+        )));
+    }
+    result.falls = falls;
+    result.executions = executions;
+    Ok(result)
 }

@@ -29,8 +29,10 @@ pub const FIGURE_WIDTH: u32 = 800;
 pub const FIGURE_HEIGHT: u32 = 500;
 /// Steps (numbers of acquisitions) tabulated in `summary.md`, where the results reach them.
 pub const TABLE_STEPS: [usize; 6] = [0, 1, 2, 5, 10, 20];
-/// Regret at or above which a stacking test counts as a fallen tower. A fallen tower has regret
-/// exactly 1; the margin absorbs rounding in `(R* − achieved) / R*`.
+/// Regret at or above which a (run, step) entry counts as a fall when the results carry no fall
+/// records (older results). A fallen tower has regret exactly 1 and the margin absorbs rounding
+/// in `(R* − achieved) / R*`, but the converse fails: a plan that stands flush with the base
+/// also has regret ≈ 1, so runs now record their falls ([`RunResult::falls`]).
 pub const FALLEN_REGRET: f64 = 0.999;
 
 /// Why [`write_outputs`] could not write its files.
@@ -780,8 +782,9 @@ fn claim_throwing_random(figures: &[(Figure, Vec<Curve>)]) -> Claim {
     }
 }
 
-/// Falls (regret ≥ [`FALLEN_REGRET`]) and non-NaN entries over all runs at steps ≥ 1.
-fn fall_counts(runs: &[&RunResult]) -> (usize, usize) {
+/// Entries (run, step ≥ 1) with regret ≥ [`FALLEN_REGRET`], and non-NaN entries: the fall
+/// count for results without fall records.
+fn regret_one_counts(runs: &[&RunResult]) -> (usize, usize) {
     runs.iter()
         .flat_map(|r| r.values.iter().skip(1))
         .filter(|v| !v.is_nan())
@@ -790,7 +793,30 @@ fn fall_counts(runs: &[&RunResult]) -> (usize, usize) {
         })
 }
 
+/// Executed test towers that fell and test towers executed, over all runs at steps ≥ 1; `None`
+/// unless every run recorded its falls at every step.
+fn recorded_fall_counts(runs: &[&RunResult]) -> Option<(usize, usize)> {
+    if runs
+        .iter()
+        .any(|r| r.executions == 0 || r.falls.len() != r.values.len())
+    {
+        return None;
+    }
+    Some(runs.iter().fold((0, 0), |(falls, total), r| {
+        let steps = r.falls.len().saturating_sub(1);
+        (
+            falls + r.falls.iter().skip(1).sum::<usize>(),
+            total + steps * r.executions,
+        )
+    }))
+}
+
 /// The single network's fall fraction at least twice the ensemble's and at least 0.05 above it.
+///
+/// Falls are the executed test towers that fell (recorded by the stacking runs). Results
+/// without fall records (written by older versions) fall back to counting (run, step) entries
+/// whose mean regret is at least [`FALLEN_REGRET`] — a proxy that also counts cautious plans
+/// that stood flush with the base (regret 1 without a fall), so with records both are shown.
 fn claim_fig3(groups: &Groups<'_>) -> Claim {
     let Some(by_strategy) = groups.get(&Figure::Fig3) else {
         return Claim::not_evaluated(CLAIM_FIG3);
@@ -801,24 +827,40 @@ fn claim_fig3(groups: &Groups<'_>) -> Claim {
     ) else {
         return Claim::not_evaluated(CLAIM_FIG3);
     };
-    let (single_falls, single_total) = fall_counts(single);
-    let (ensemble_falls, ensemble_total) = fall_counts(ensemble);
+    let proxy = (regret_one_counts(single), regret_one_counts(ensemble));
+    let recorded = recorded_fall_counts(single).zip(recorded_fall_counts(ensemble));
+    let ((single_falls, single_total), (ensemble_falls, ensemble_total)) =
+        recorded.unwrap_or(proxy);
     if single_total == 0 || ensemble_total == 0 {
         return Claim::not_evaluated(CLAIM_FIG3);
     }
     let fs = single_falls as f64 / single_total as f64;
     let fe = ensemble_falls as f64 / ensemble_total as f64;
     let held = fs >= 2.0 * fe && fs - fe >= 0.05;
+    let needs = "(needs single ≥ 2 × ensemble and single − ensemble ≥ 0.05)";
+    let evidence = if recorded.is_some() {
+        let ((ps, pst), (pe, pet)) = proxy;
+        format!(
+            "fraction of executed test towers (steps ≥ 1) that fell: single network \
+             {single_falls}/{single_total} = {}, ensemble {ensemble_falls}/{ensemble_total} = {} \
+             {needs}; for comparison, (run, step ≥ 1) entries with mean regret ≥ \
+             {FALLEN_REGRET}: single network {ps}/{pst}, ensemble {pe}/{pet}",
+            fmt3(fs),
+            fmt3(fe)
+        )
+    } else {
+        format!(
+            "fraction of (run, step ≥ 1) entries with regret ≥ {FALLEN_REGRET} (no fall \
+             records in these results): single network {single_falls}/{single_total} = {}, \
+             ensemble {ensemble_falls}/{ensemble_total} = {} {needs}",
+            fmt3(fs),
+            fmt3(fe)
+        )
+    };
     Claim {
         statement: CLAIM_FIG3,
         verdict: Verdict::from_bool(held),
-        evidence: format!(
-            "fraction of (run, step ≥ 1) entries with regret ≥ {FALLEN_REGRET}: single network \
-             {single_falls}/{single_total} = {}, ensemble {ensemble_falls}/{ensemble_total} = {} \
-             (needs single ≥ 2 × ensemble and single − ensemble ≥ 0.05)",
-            fmt3(fs),
-            fmt3(fe)
-        ),
+        evidence,
     }
 }
 
@@ -932,6 +974,8 @@ mod tests {
             values,
             actions: vec![serde_json::json!({"placement": 0.0}); n],
             outcomes: vec![1.0; n],
+            falls: Vec::new(),
+            executions: 0,
         }
     }
 
@@ -1283,6 +1327,46 @@ mod tests {
         assert!(
             c[4].evidence.contains("16/200 = 0.080") && c[4].evidence.contains("8/200 = 0.040")
         );
+    }
+
+    /// Regression: a cautious plan that stands flush with the base has regret ≈ 1 and was
+    /// counted as a fall. With fall records the claim counts the towers that actually fell.
+    #[test]
+    fn figure3_counts_recorded_falls_not_regret_one() {
+        let mut runs = Vec::new();
+        for r in 0..10 {
+            // Both learners: regret 1 at every step (the ensemble by standing flush, the single
+            // network by falling in 3 of its 5 executions in runs 0..5).
+            let mut single = run(Figure::Fig3, Strategy::SingleNetwork, r, vec![1.0; 21]);
+            single.executions = 5;
+            single.falls = vec![if r < 5 { 3 } else { 0 }; 21];
+            let mut ensemble = run(Figure::Fig3, Strategy::InformationGain, r, vec![1.0; 21]);
+            ensemble.executions = 5;
+            ensemble.falls = vec![0; 21];
+            ensemble.falls[1] = 1;
+            runs.push(single);
+            runs.push(ensemble);
+        }
+        let results = Results {
+            config: serde_json::Value::Null,
+            runs,
+        };
+        let c = claims_of(&results);
+        // Single 5 runs × 20 steps × 3 = 300 of 1000; ensemble 1 of 1000 ⇒ held.
+        assert_eq!(c[4].verdict, Verdict::Held, "{}", c[4].evidence);
+        assert!(
+            c[4].evidence.contains("300/1000 = 0.300")
+                && c[4].evidence.contains("1/1000 = 0.001")
+                && c[4].evidence.contains("single network 200/200, ensemble 200/200"),
+            "{}",
+            c[4].evidence
+        );
+        // The proxy alone (records dropped from one run) cannot tell them apart ⇒ did not hold.
+        let mut proxy_only = results;
+        proxy_only.runs[0].falls.clear();
+        let c = claims_of(&proxy_only);
+        assert_eq!(c[4].verdict, Verdict::DidNotHold, "{}", c[4].evidence);
+        assert!(c[4].evidence.contains("no fall records"), "{}", c[4].evidence);
     }
 
     #[test]

@@ -86,6 +86,18 @@ pub struct RunResult {
     pub actions: Vec<serde_json::Value>,
     /// Their outcomes.
     pub outcomes: Vec<f64>,
+    /// Stacking: how many of the task's executed test towers fell after 0, 1, …, budget
+    /// acquisitions (empty for throwing, and in results written before falls were recorded).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub falls: Vec<usize>,
+    /// Stacking: test towers executed per evaluation (the denominator of `falls`; 0 without
+    /// fall records).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub executions: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// Everything a reproduction run (or a merge of shards) produced.

@@ -116,6 +116,17 @@ impl Environment for StackingEnv {
     }
 }
 
+/// The result of one evaluation of the overhang task ([`OverhangTask::evaluate`]).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TaskOutcome {
+    /// Mean regret over the executions.
+    pub regret: f64,
+    /// Executed towers that fell.
+    pub falls: usize,
+    /// Executed towers.
+    pub executions: usize,
+}
+
 /// The maximum-overhang task on a fixed set of base blocks.
 #[derive(Clone, Debug)]
 pub struct OverhangTask {
@@ -192,8 +203,25 @@ impl OverhangTask {
         belief: &Belief<'_, N, L>,
         rng: &mut ChaCha8Rng,
     ) -> Result<f64, MetricError> {
+        Ok(self.evaluate(env, belief, rng)?.regret)
+    }
+
+    /// Plans on every base under `belief` and executes each plan `executions` times: the mean
+    /// regret and how many of the executed towers fell.
+    ///
+    /// A fall has regret exactly 1, but regret 1 does not mean a fall: a tower that stands with
+    /// zero overhang (the cautious plan when the centre of mass is unknown) also has regret 1,
+    /// and noise can push a standing tower's regret above 1. Falls are therefore counted from
+    /// the executions themselves.
+    pub fn evaluate<N: Network, L: Likelihood>(
+        &self,
+        env: &StackingEnv,
+        belief: &Belief<'_, N, L>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<TaskOutcome, MetricError> {
         let mut total = 0.0;
-        let mut n = 0;
+        let mut executions = 0;
+        let mut falls = 0;
         for &base in &self.bases {
             let plan = self.plan(env, belief, base)?;
             let bottom = env.base(base);
@@ -201,9 +229,14 @@ impl OverhangTask {
             for _ in 0..self.executions.max(1) {
                 let out = execute_overhang(bottom, &env.new_block, plan.offset, env.noise_sd, rng)?;
                 total += out.regret;
-                n += 1;
+                executions += 1;
+                falls += usize::from(!out.stood);
             }
         }
-        Ok(total / n as f64)
+        Ok(TaskOutcome {
+            regret: total / executions as f64,
+            falls,
+            executions,
+        })
     }
 }
