@@ -23,8 +23,8 @@
 
 use clap::Parser;
 use ofm::domains::stacking::env::{OverhangTask, StackingEnv};
-use ofm::domains::stacking::overhang::execute_overhang;
 use ofm::domains::stacking::model::{self, no_latent_model, stacking_model};
+use ofm::domains::stacking::overhang::execute_overhang;
 use ofm::domains::stacking::{
     Block, BlockDistribution, StackingConfig, StackingDataset, Tower, analyze,
 };
@@ -91,16 +91,17 @@ fn clamp(p: f64) -> f64 {
 /// (accuracy, mean log-loss) of probabilities `p` for outcomes `y`.
 fn score(p: &[f64], y: &[bool]) -> (f64, f64) {
     let n = p.len() as f64;
-    let acc = p
-        .iter()
-        .zip(y)
-        .filter(|(p, y)| (**p > 0.5) == **y)
-        .count() as f64
-        / n;
+    let acc = p.iter().zip(y).filter(|(p, y)| (**p > 0.5) == **y).count() as f64 / n;
     let ll = p
         .iter()
         .zip(y)
-        .map(|(&p, &y)| -if y { clamp(p).ln() } else { (1.0 - clamp(p)).ln() })
+        .map(|(&p, &y)| {
+            -if y {
+                clamp(p).ln()
+            } else {
+                (1.0 - clamp(p)).ln()
+            }
+        })
         .sum::<f64>()
         / n;
     (acc, ll)
@@ -275,7 +276,12 @@ fn report<N: Network, L: Likelihood>(
         }
         println!(
             "{what:>7} step {step:>6}: q means: mean {:.2} {:.2} {:.2}, sd {:.2} {:.2} {:.2}",
-            mm[0], mm[1], mm[2], ms[0].sqrt(), ms[1].sqrt(), ms[2].sqrt()
+            mm[0],
+            mm[1],
+            mm[2],
+            ms[0].sqrt(),
+            ms[1].sqrt(),
+            ms[2].sqrt()
         );
     }
     println!(
@@ -324,7 +330,11 @@ fn fit<N: Network, L: Likelihood>(
 }
 
 /// Held-out pair towers of the new block: (transitions, outcomes).
-fn pair_tests(env: &mut StackingEnv, n: usize, rng: &mut ChaCha8Rng) -> (Vec<Transition>, Vec<bool>) {
+fn pair_tests(
+    env: &mut StackingEnv,
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<Transition>, Vec<bool>) {
     let cands = env.candidates(n, rng);
     let ts = cands.iter().map(|a| env.transition(a)).collect();
     let ys = cands.iter().map(|a| env.execute(a, rng) == 1.0).collect();
@@ -366,7 +376,9 @@ fn oracle_regret(env: &StackingEnv, task: &OverhangTask, rng: &mut ChaCha8Rng) -
             }
         }
         for _ in 0..task.executions {
-            total += execute_overhang(&bottom, &top, best.1, 0.003, rng).unwrap().regret;
+            total += execute_overhang(&bottom, &top, best.1, 0.003, rng)
+                .unwrap()
+                .regret;
             n += 1;
         }
     }
@@ -398,7 +410,8 @@ fn phi(x: f64) -> f64 {
     let t = 1.0 / (1.0 + 0.327_591_1 * z);
     let poly = t
         * (0.254_829_592
-            + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
     let erf = 1.0 - poly * (-z * z).exp();
     if x >= 0.0 {
         0.5 * (1.0 + erf)
@@ -451,7 +464,11 @@ fn ideal_bayes_regret(
             let bottom = env.training().blocks()[a.base];
             for (lw, c) in log_w.iter_mut().zip(&grid) {
                 let p = pair_p_stable(&bottom, a.offset, *c).clamp(1e-12, 1.0 - 1e-12);
-                *lw += if outcomes[obs] == 1.0 { p.ln() } else { (1.0 - p).ln() };
+                *lw += if outcomes[obs] == 1.0 {
+                    p.ln()
+                } else {
+                    (1.0 - p).ln()
+                };
             }
             obs += 1;
         }
@@ -545,9 +562,16 @@ fn adaptation(
             executions: 5,
         };
         let new_object = env.new_object();
-        for (i, r) in ideal_bayes_regret(&env, &train_actions, &outcomes, &checkpoints, &task, 99 + k as u64)
-            .into_iter()
-            .enumerate()
+        for (i, r) in ideal_bayes_regret(
+            &env,
+            &train_actions,
+            &outcomes,
+            &checkpoints,
+            &task,
+            99 + k as u64,
+        )
+        .into_iter()
+        .enumerate()
         {
             ideal[i] += r;
         }
@@ -577,9 +601,17 @@ fn adaptation(
                     let mut t = env.transition(&train_actions[obs]);
                     t.outcome = outcomes[obs];
                     if which == 0 {
-                        latent_learner.as_mut().unwrap().observe(&t, obs as u64).unwrap();
+                        latent_learner
+                            .as_mut()
+                            .unwrap()
+                            .observe(&t, obs as u64)
+                            .unwrap();
                     } else {
-                        plain_learner.as_mut().unwrap().observe(&t, obs as u64).unwrap();
+                        plain_learner
+                            .as_mut()
+                            .unwrap()
+                            .observe(&t, obs as u64)
+                            .unwrap();
                     }
                     obs += 1;
                 }

@@ -5,11 +5,11 @@ use ofm_domains::stacking::env::{OverhangTask, StackingEnv};
 use ofm_domains::stacking::model::{self, stacking_model};
 use ofm_domains::stacking::overhang::{execute_overhang, optimal_overhang};
 use ofm_domains::stacking::{Block, BlockDistribution, BlockSet, StackingConfig, StackingDataset};
-use ofm_inference::optim::Adam;
-use ofm_inference::train::{TrainConfig, train};
 use ofm_inference::acquisition::Belief;
 use ofm_inference::active::Environment;
+use ofm_inference::optim::Adam;
 use ofm_inference::predictive::WeightedLatents;
+use ofm_inference::train::{TrainConfig, train};
 use rand::SeedableRng;
 use rand::rngs::ChaCha8Rng;
 
@@ -60,7 +60,9 @@ fn evaluate_counts_the_executions_that_fell() {
     .unwrap();
     let data = model::transitions(&ds);
     let mut untrained = stacking_model(2, 5).unwrap();
-    untrained.set_normalisation(model::normalisation(&data)).unwrap();
+    untrained
+        .set_normalisation(model::normalisation(&data))
+        .unwrap();
     let cfg = TrainConfig {
         latent_samples: 2,
         theta_optimizer: Adam::with_lr(3e-3).unwrap(),
@@ -79,9 +81,12 @@ fn evaluate_counts_the_executions_that_fell() {
     for seed in 0..20u64 {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         env.set_new_block(Block::sample(&BlockDistribution::default(), &mut rng));
-        let belief =
-            Belief::latent(&model, env.new_object(), WeightedLatents::uniform(3, vec![0.0; 3]))
-                .unwrap();
+        let belief = Belief::latent(
+            &model,
+            env.new_object(),
+            WeightedLatents::uniform(3, vec![0.0; 3]),
+        )
+        .unwrap();
         let out = task
             .evaluate(&env, &belief, &mut ChaCha8Rng::seed_from_u64(100 + seed))
             .unwrap();

@@ -124,11 +124,17 @@ impl ReproduceConfig {
             plan_candidates: 100,
             ..c.throwing
         };
+        // The paper's training set (50 blocks × 2500 towers), ensemble size (M = 7) and the
+        // full run's training length (so quick and full share one cached training phase).
+        // With 25 blocks × 1000 towers, M = 5 and 2500 steps the latent space did not
+        // generalise to new blocks: the ensemble's test towers fell 10.8 % of the time (single
+        // network 16.0 %) and information gain trailed the no-latent baseline. Training is
+        // cheap next to the adaptation runs (~1.5 min on one core).
         c.stacking = StackingSetup {
-            blocks: 25,
-            towers: 1000,
-            members: 5,
-            train_steps: 2500,
+            blocks: 50,
+            towers: 2500,
+            members: 7,
+            train_steps: 6000,
             particles: 500,
             belief_points: 128,
             candidates: 50,

@@ -1357,7 +1357,9 @@ mod tests {
         assert!(
             c[4].evidence.contains("300/1000 = 0.300")
                 && c[4].evidence.contains("1/1000 = 0.001")
-                && c[4].evidence.contains("single network 200/200, ensemble 200/200"),
+                && c[4]
+                    .evidence
+                    .contains("single network 200/200, ensemble 200/200"),
             "{}",
             c[4].evidence
         );
@@ -1366,7 +1368,11 @@ mod tests {
         proxy_only.runs[0].falls.clear();
         let c = claims_of(&proxy_only);
         assert_eq!(c[4].verdict, Verdict::DidNotHold, "{}", c[4].evidence);
-        assert!(c[4].evidence.contains("no fall records"), "{}", c[4].evidence);
+        assert!(
+            c[4].evidence.contains("no fall records"),
+            "{}",
+            c[4].evidence
+        );
     }
 
     #[test]
