@@ -1352,11 +1352,12 @@ mod tests {
             runs,
         };
         let c = claims_of(&results);
-        // Single 5 runs × 20 steps × 3 = 300 of 1000; ensemble 1 of 1000 ⇒ held.
+        // Single 5 runs × 20 steps × 3 = 300 of 1000; ensemble 1 in each run, 10 of 1000 ⇒
+        // held.
         assert_eq!(c[4].verdict, Verdict::Held, "{}", c[4].evidence);
         assert!(
             c[4].evidence.contains("300/1000 = 0.300")
-                && c[4].evidence.contains("1/1000 = 0.001")
+                && c[4].evidence.contains("ensemble 10/1000 = 0.010")
                 && c[4]
                     .evidence
                     .contains("single network 200/200, ensemble 200/200"),
