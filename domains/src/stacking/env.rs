@@ -3,7 +3,7 @@
 //! An episode is a new block with hidden mass and centre of mass. Experiments are 2-block
 //! towers with the new block placed on a training block (offsets drawn like the training
 //! towers'); executing one adds the 3 mm placement noise and reports whether it stands. The
-//! task places the new block on a training block to maximise E[R] = −1·(1 − p̄) + r·p̄.
+//! task places the new block on a training block to maximise E\[R\] = −1·(1 − p̄) + r·p̄.
 
 use super::model::{pair_tower, transition};
 use super::overhang::{execute_overhang, optimal_overhang};
@@ -176,7 +176,7 @@ impl OverhangTask {
         out
     }
 
-    /// The placement on `base` maximising E[R] = −(1 − p̄) + r·p̄ under `belief`.
+    /// The placement on `base` maximising E\[R\] = −(1 − p̄) + r·p̄ under `belief`.
     pub fn plan<N: Network, L: Likelihood>(
         &self,
         env: &StackingEnv,
