@@ -21,7 +21,7 @@ use std::ops::{Add, AddAssign};
 pub(crate) trait Real:
     Copy + Default + Debug + PartialOrd + Add<Output = Self> + AddAssign + Send + Sync + 'static
 {
-    /// 0 and 1.
+    /// 0.
     const ZERO: Self;
     /// 1.
     const ONE: Self;
