@@ -6,7 +6,6 @@
 
 use super::train::throwing_model;
 use ofm_dsl::network::Network;
-use rayon::prelude::*;
 use serde_json::{Value, json};
 use std::time::Instant;
 
@@ -60,10 +59,9 @@ fn macs_per_forward() -> usize {
 pub fn bench_peak() -> Value {
     let per_thread = gflops_per_thread();
     let threads = rayon::current_num_threads();
-    let all: f64 = (0..threads)
-        .into_par_iter()
-        .map(|_| gflops_per_thread())
-        .sum();
+    // Every thread of the pool at once, so that shared clocks and caches are loaded as in the
+    // benchmarks.
+    let all: f64 = rayon::broadcast(|_| gflops_per_thread()).iter().sum();
     let forward = macs_per_forward();
     // A training sample costs a forward pass, the weight gradient and the input gradient
     // (each one multiply–add per weight); the step has 10 members × 16 data × 10 latent samples.
