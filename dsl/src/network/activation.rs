@@ -95,24 +95,7 @@ impl Activation {
     /// (same length). This is the batched forward step that the adjoint pass later consumes.
     pub fn apply_batch(self, values: &mut [f64], derivs: &mut [f64]) {
         debug_assert_eq!(values.len(), derivs.len());
-        match self {
-            Activation::Identity => derivs.fill(1.0),
-            Activation::Relu => relu_with_mask(values, derivs),
-            smooth => {
-                for (v, d) in values.iter_mut().zip(derivs.iter_mut()) {
-                    (*v, *d) = smooth.value_and_derivative(*v);
-                }
-            }
-        }
-    }
-
-    /// Applies the activation in place to `values` (a forward-only pass: no derivatives).
-    pub fn apply_in_place(self, values: &mut [f64]) {
-        match self {
-            Activation::Identity => {}
-            Activation::Relu => relu(values),
-            smooth => values.iter_mut().for_each(|v| *v = smooth.apply(*v)),
-        }
+        super::kernel::activate_with_derivative(self, values, derivs);
     }
 
     /// The He/Kaiming gain for a layer followed by this activation: the factor by which the
@@ -190,25 +173,5 @@ mod tests {
         assert_eq!(s, "\"softplus\"");
         let a: Activation = serde_json::from_str("\"relu\"").unwrap();
         assert_eq!(a, Activation::Relu);
-    }
-}
-
-/// `v ← max(v, 0)` and `d ← [v > 0]`, branch-free so that it vectorises; compiled per
-/// instruction set because it runs over every hidden unit of every batch.
-#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn relu_with_mask(values: &mut [f64], derivs: &mut [f64]) {
-    for (v, d) in values.iter_mut().zip(derivs.iter_mut()) {
-        let pos = *v > 0.0;
-        *d = if pos { 1.0 } else { 0.0 };
-        *v = if pos { *v } else { 0.0 };
-    }
-}
-
-/// `v ← max(v, 0)` (the derivative-free forward pass), with the same comparison as
-/// [`Activation::apply`] so that both paths agree bit for bit (NaN and −0 map to 0).
-#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn relu(values: &mut [f64]) {
-    for v in values.iter_mut() {
-        *v = if *v > 0.0 { *v } else { 0.0 };
     }
 }

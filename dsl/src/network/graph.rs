@@ -375,8 +375,12 @@ impl GraphNet {
                     *zv = pa_q[s.recv[e]] + pb_q[s.send[e]] + b0[q];
                 }
             }
-            let dz0 = zeroed(&mut rs.dz0, mw1 * n_edges);
-            first.act.apply_batch(z, dz0);
+            if for_adjoint {
+                let dz0 = zeroed(&mut rs.dz0, mw1 * n_edges);
+                first.act.apply_batch(z, dz0);
+            } else {
+                kernel::activate(first.act, z);
+            }
             let stack = Stack {
                 layers: rest,
                 extra_rows: 0,

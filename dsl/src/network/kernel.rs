@@ -319,8 +319,8 @@ fn bias_relu_with_mask<T: Real>(bias: &[T], n: usize, c: &mut [T], d: &mut [T]) 
 }
 
 /// The activation in place; the smooth ones evaluate the `f64` function and round (exact for
-/// `f64`, where this is [`Activation::apply_in_place`]).
-fn activate<T: Real>(act: Activation, y: &mut [T]) {
+/// `f64`). ReLU is one branch-free, vectorised pass.
+pub(crate) fn activate<T: Real>(act: Activation, y: &mut [T]) {
     match act {
         Activation::Identity => {}
         Activation::Relu => bias_relu(&[T::ZERO], y.len(), y),
@@ -330,8 +330,8 @@ fn activate<T: Real>(act: Activation, y: &mut [T]) {
     }
 }
 
-/// The activation in place with its derivative in `d` (as [`Activation::apply_batch`]).
-fn activate_with_derivative<T: Real>(act: Activation, y: &mut [T], d: &mut [T]) {
+/// The activation in place with its derivative in `d` (behind [`Activation::apply_batch`]).
+pub(crate) fn activate_with_derivative<T: Real>(act: Activation, y: &mut [T], d: &mut [T]) {
     match act {
         Activation::Identity => d.fill(T::ONE),
         Activation::Relu => bias_relu_with_mask(&[T::ZERO], y.len(), y, d),
