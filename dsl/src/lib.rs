@@ -63,7 +63,7 @@ pub mod prelude {
     pub use crate::network::graph::{GraphNet, Relation};
     pub use crate::network::mlp::Mlp;
     pub use crate::network::{
-        Batch, BatchGrads, IoDims, Network, ObjectCount, ParamLayout, Precision, Sample,
+        Batch, BatchGrads, IoDims, LatentGrid, Network, ObjectCount, ParamLayout, Precision, Sample,
     };
     pub use crate::outcome::{Bernoulli, Conditional, Gaussian, Likelihood, Outcome};
     pub use crate::scalar::Scalar;

@@ -155,6 +155,16 @@ pub trait Likelihood: Clone + Debug + Send + Sync {
     fn validate(&self) -> Result<(), OutcomeError> {
         Ok(())
     }
+    /// `log[(1/M) Σ_m p(y | outputs_m)]` — the ensemble-marginal log-likelihood — for the outputs
+    /// of `M = outputs.len() / n_outputs` members, row-major. The default takes the log-sum-exp
+    /// of [`log_likelihood`](Likelihood::log_likelihood) in one pass.
+    fn log_mean_likelihood(&self, outputs: &[f64], y: f64) -> f64 {
+        let mut mixture = LogMeanExp::default();
+        for o in outputs.chunks_exact(self.n_outputs().max(1)) {
+            mixture.add(self.log_likelihood::<f64>(o, y), 1.0);
+        }
+        mixture.value()
+    }
     /// log p(y | outputs) and its gradient w.r.t. the outputs (written into `grad`).
     /// The default uses one forward-mode pass per output.
     fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
@@ -256,6 +266,49 @@ impl Bernoulli {
     }
 }
 
+/// `ln[(1/M) Σ_m c_m e^{x_m}]` accumulated in one pass (the running maximum of `x` is the
+/// shift that keeps the sum in range; it changes rarely, so each term costs about one
+/// exponential).
+#[derive(Clone, Copy, Debug)]
+struct LogMeanExp {
+    shift: f64,
+    sum: f64,
+    count: usize,
+}
+
+impl Default for LogMeanExp {
+    fn default() -> Self {
+        LogMeanExp {
+            shift: f64::NEG_INFINITY,
+            sum: 0.0,
+            count: 0,
+        }
+    }
+}
+
+impl LogMeanExp {
+    /// Adds the term `scale · e^x` (`scale > 0`).
+    fn add(&mut self, x: f64, scale: f64) {
+        self.count += 1;
+        if x > self.shift {
+            self.sum = self.sum * (self.shift - x).exp() + scale;
+            self.shift = x;
+        } else if x == f64::NEG_INFINITY {
+            // A zero term; with `shift` also −∞ the subtraction below would give NaN.
+        } else {
+            // NaN lands here and makes the sum NaN, as it should.
+            self.sum += scale * (x - self.shift).exp();
+        }
+    }
+    /// The value; −∞ when every term is zero (or there are none).
+    fn value(&self) -> f64 {
+        if self.shift == f64::NEG_INFINITY && !self.sum.is_nan() {
+            return f64::NEG_INFINITY;
+        }
+        self.shift + self.sum.ln() - (self.count as f64).ln()
+    }
+}
+
 impl Likelihood for Gaussian {
     fn n_outputs(&self) -> usize {
         match self.scale {
@@ -284,6 +337,17 @@ impl Likelihood for Gaussian {
     }
     fn validate(&self) -> Result<(), OutcomeError> {
         Gaussian::validate(self)
+    }
+    /// With `q_m = −½((y − μ_m)/σ_m)²`, the mixture is `ln Σ_m e^{q_m}/σ_m − ln M − ½ ln 2π`:
+    /// scaling each term by `1/σ_m` instead of adding `−ln σ_m` saves a logarithm per member.
+    fn log_mean_likelihood(&self, outputs: &[f64], y: f64) -> f64 {
+        let mut mixture = LogMeanExp::default();
+        for o in outputs.chunks_exact(self.n_outputs()) {
+            let sigma = self.sigma(o);
+            let u = (y - o[0]) / sigma;
+            mixture.add(-0.5 * u * u, sigma.recip());
+        }
+        mixture.value() - 0.5 * (2.0 * std::f64::consts::PI).ln()
     }
     fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
         let sigma = self.sigma(outputs);
@@ -384,6 +448,9 @@ impl Likelihood for Outcome {
     fn validate(&self) -> Result<(), OutcomeError> {
         dispatch!(self, l => Likelihood::validate(l))
     }
+    fn log_mean_likelihood(&self, outputs: &[f64], y: f64) -> f64 {
+        dispatch!(self, l => l.log_mean_likelihood(outputs, y))
+    }
     fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
         dispatch!(self, l => l.log_likelihood_and_grad(outputs, y, grad))
     }
@@ -392,6 +459,50 @@ impl Likelihood for Outcome {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The one-pass ensemble mixture equals the log-sum-exp of the members' log-likelihoods,
+    /// and the Gaussian's logarithm-saving form equals the default.
+    #[test]
+    fn log_mean_likelihood_is_the_mixture() {
+        let heads = [
+            Outcome::from(Gaussian::heteroscedastic()),
+            Outcome::from(Gaussian::fixed(0.3)),
+            Outcome::from(Bernoulli::logits()),
+        ];
+        for head in heads {
+            let k = head.n_outputs();
+            // Members far apart, so the shift changes and some terms are ≪ the largest.
+            let outputs: Vec<f64> = (0..5 * k)
+                .map(|i| ((i * 7919) % 13) as f64 * 0.7 - 4.0)
+                .collect();
+            for y in [0.0, 1.0, 2.5] {
+                if head.check_outcome(y).is_err() {
+                    continue;
+                }
+                let lps: Vec<f64> = outputs
+                    .chunks_exact(k)
+                    .map(|o| head.log_likelihood::<f64>(o, y))
+                    .collect();
+                let want = crate::scalar::log_sum_exp(&lps) - 5f64.ln();
+                let got = head.log_mean_likelihood(&outputs, y);
+                // Terms summed in another order, scaled instead of shifted: ≈ 1e-15 relative.
+                assert!(
+                    (got - want).abs() < 1e-12 * want.abs().max(1.0),
+                    "{head:?} {y}: {got} vs {want}"
+                );
+            }
+        }
+        // Zero-density members contribute nothing; all zero gives −∞; NaN propagates.
+        let g = Gaussian::fixed(1.0);
+        assert_eq!(
+            g.log_mean_likelihood(&[f64::INFINITY], 0.0),
+            f64::NEG_INFINITY
+        );
+        let one = g.log_mean_likelihood(&[0.0], 0.0);
+        let two = g.log_mean_likelihood(&[0.0, f64::INFINITY], 0.0);
+        assert!((two - (one - 2f64.ln())).abs() < 1e-15);
+        assert!(g.log_mean_likelihood(&[f64::NAN, 0.0], 0.0).is_nan());
+    }
 
     /// The hand-written gradients equal forward mode (the trait's default) for every head.
     #[test]

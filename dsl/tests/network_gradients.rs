@@ -699,3 +699,92 @@ fn binding_checks_dimensions() {
     assert_eq!(g.layout().len(), g.n_params());
     assert_eq!(g.init(&mut rng(1)).len(), g.n_params());
 }
+
+/// The latent-grid pass — each layer's context and latent terms computed once — gives the
+/// outputs of the full batch of pairs, for every activation, with and without re-injection,
+/// for output widths on both sides of the few-rows kernel, in both precisions, and for
+/// contexts where the varying latent fills no slot, one slot or several.
+#[test]
+fn latent_grid_pass_equals_the_full_batch() {
+    let mut r = rng(40);
+    for (case, (act, reinject, outputs, precision)) in [
+        (Activation::Relu, true, 2, Precision::F64),
+        (Activation::Relu, true, 2, Precision::F32),
+        (Activation::Tanh, true, 1, Precision::F64),
+        (Activation::Softplus, false, 3, Precision::F64),
+        (Activation::Relu, false, 6, Precision::F32),
+        (Activation::Sigmoid, true, 5, Precision::F64),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let dims = IoDims {
+            globals: 2,
+            object_features: 1,
+            latent: 2,
+            objects: ObjectCount::Exactly(2),
+            outputs,
+        };
+        let mut net = Mlp::new([7, 19])
+            .activation(act)
+            .forward_precision(precision);
+        if reinject {
+            net = net.reinject_latents();
+        }
+        net.bind(&dims).unwrap();
+        let p = params_for(&net, &mut r);
+        let contexts = batch_for(&dims, 5, &[2], &mut r);
+        let slots = vec![vec![0], vec![1], vec![0, 1], vec![], vec![1]];
+        // 37 latents: two full 16-column blocks and a partial one.
+        let latents = uniform(&mut r, 37 * 2, 1.5);
+        let grid = ofm_dsl::network::LatentGrid {
+            contexts: &contexts,
+            slots: &slots,
+            latents: &latents,
+        };
+        assert_eq!((grid.n_latents(), grid.len()), (37, 185));
+        let batch = grid.to_batch();
+        // Pair (t = 2, p = 3): both objects take z_3.
+        assert_eq!(
+            batch.sample(2 * 37 + 3).latents,
+            &[latents[6], latents[7]].repeat(2)[..]
+        );
+        let (mut want, mut got) = (Vec::new(), Vec::new());
+        net.forward_batch(&p, &batch, &mut want);
+        net.forward_latent_grid(&p, &grid, &mut got);
+        assert_eq!(got.len(), want.len());
+        // The same sums in another order (f64: ≈ 1e-15 relative); in f32 both passes round at
+        // 6e-8 per value, as in the f32 test above.
+        let tol = if precision == Precision::F64 {
+            1e-12
+        } else {
+            1e-5
+        };
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert!(
+                (g - w).abs() <= tol * w.abs().max(1.0),
+                "case {case} output {i}: {g} vs {w}"
+            );
+        }
+    }
+}
+
+/// The GNN has no grid pass of its own: the default runs the full batch.
+#[test]
+fn latent_grid_default_is_the_full_batch() {
+    let mut r = rng(41);
+    let net = stacking_net(6, 2, Relation::AboveToBelow, Activation::Relu);
+    let p = params_for(&net, &mut r);
+    let contexts = batch_for(&stacking_dims(), 3, &[2, 3, 5], &mut r);
+    let slots = vec![vec![1], vec![0, 2], vec![4]];
+    let latents = uniform(&mut r, 4 * 3, 1.0);
+    let grid = ofm_dsl::network::LatentGrid {
+        contexts: &contexts,
+        slots: &slots,
+        latents: &latents,
+    };
+    let (mut want, mut got) = (Vec::new(), Vec::new());
+    net.forward_batch(&p, &grid.to_batch(), &mut want);
+    net.forward_latent_grid(&p, &grid, &mut got);
+    assert_eq!(got, want);
+}

@@ -8,7 +8,7 @@
 
 use crate::target::LatentTarget;
 use ofm_dsl::model::{DataError, Model, Transition};
-use ofm_dsl::network::{Batch, BatchGrads, Network, Sample};
+use ofm_dsl::network::{Batch, BatchGrads, LatentGrid, Network, Sample};
 use ofm_dsl::outcome::Likelihood;
 use ofm_dsl::scalar::{Scalar, log_sum_exp, log_sum_exp_generic};
 use std::ops::Range;
@@ -163,7 +163,6 @@ impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
     }
 
     fn log_likelihood_batch(&self, particles: &[f64], range: Range<usize>, out: &mut [f64]) {
-        let d = self.dim();
         let n_p = out.len();
         out.iter_mut().for_each(|o| *o = 0.0);
         let n_t = range.len();
@@ -172,27 +171,40 @@ impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
         }
         let net = self.model.net();
         let n_out = net.io().outputs;
-        let mut batch = Batch::for_dims(&net.io());
-        let mut scratch = Vec::new();
-        for p in 0..n_p {
-            let z = &particles[p * d..(p + 1) * d];
-            for t in range.clone() {
-                self.push_row(&mut batch, &self.obs[t], z, &mut scratch);
-            }
+        // Every (observation, particle) pair, with the new object's slots taking the particle.
+        let mut contexts = Batch::for_dims(&net.io());
+        let mut slots = Vec::with_capacity(n_t);
+        for o in &self.obs[range.clone()] {
+            contexts.push_objects(&o.globals, &o.features, &o.latents, o.n_objects);
+            slots.push(o.slots.clone());
         }
+        let grid = LatentGrid {
+            contexts: &contexts,
+            slots: &slots,
+            latents: particles,
+        };
         let m = self.model.n_members();
-        let mut lp = vec![0.0; m * n_p * n_t]; // [row][member]
-        let mut outputs = Vec::new();
-        for k in 0..m {
-            net.forward_batch(self.model.member_params(k), &batch, &mut outputs);
-            for (r, o) in outputs.chunks_exact(n_out).enumerate() {
-                let t = range.start + r % n_t;
-                lp[r * m + k] = self.model.outcome().log_likelihood::<f64>(o, self.obs[t].y);
+        // Each member's outputs, then per pair the members' outputs side by side.
+        let mut member_outputs = vec![Vec::new(); m];
+        for (k, outputs) in member_outputs.iter_mut().enumerate() {
+            net.forward_latent_grid(self.model.member_params(k), &grid, outputs);
+        }
+        let mut pair = vec![0.0; m * n_out];
+        let mut values = vec![0.0; n_p * n_t]; // [particle][observation]
+        for t in 0..n_t {
+            let y = self.obs[range.start + t].y;
+            for p in 0..n_p {
+                // Grid row t·n_p + p is observation t with particle p.
+                let row = (t * n_p + p) * n_out;
+                for (dst, outputs) in pair.chunks_exact_mut(n_out).zip(&member_outputs) {
+                    dst.copy_from_slice(&outputs[row..row + n_out]);
+                }
+                values[p * n_t + t] = self.model.outcome().log_mean_likelihood(&pair, y);
             }
         }
-        let log_m = (m as f64).ln();
-        for (r, row) in lp.chunks_exact(m).enumerate() {
-            out[r / n_t] += log_sum_exp(row) - log_m - self.log_jacobian;
+        // Summed over observations in order, per particle.
+        for (o, row) in out.iter_mut().zip(values.chunks_exact(n_t)) {
+            *o = row.iter().map(|v| v - self.log_jacobian).sum();
         }
     }
 
@@ -258,5 +270,62 @@ impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
             row_start += n_obj;
         }
         (value, grad)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ofm_dsl::prelude::*;
+
+    /// The batched likelihood (grid pass, one-pass mixture) equals the generic per-observation
+    /// likelihood summed over the range, in both forward precisions.
+    #[test]
+    fn batched_likelihood_equals_the_generic_one() {
+        for precision in [Precision::F64, Precision::F32] {
+            let model = Model::builder()
+                .objects(Latents::per_object(2).prior(Prior::standard()))
+                .observed(Features::new(&["angle", "spin"]))
+                .dynamics(Ensemble::of(
+                    4,
+                    Mlp::new([16, 24])
+                        .reinject_latents()
+                        .forward_precision(precision),
+                ))
+                .outcome(Gaussian::heteroscedastic().min_scale(0.1))
+                .seed(3)
+                .build()
+                .unwrap();
+            let data: Vec<Transition> = (0..7)
+                .map(|i| Transition {
+                    objects: vec![0],
+                    object_features: vec![],
+                    globals: vec![0.3 * i as f64 - 1.0, 0.5 - 0.2 * i as f64],
+                    outcome: 0.4 * i as f64 - 1.2,
+                })
+                .collect();
+            let target = EnsembleTarget::new(&model, &data, 0).unwrap();
+            // 21 particles: a full f32 block, a partial one and an f64 remainder.
+            let particles: Vec<f64> = (0..42)
+                .map(|i| ((i * 37) % 17) as f64 * 0.25 - 2.0)
+                .collect();
+            let mut got = vec![0.0; 21];
+            target.log_likelihood_batch(&particles, 2..7, &mut got);
+            for (p, g) in got.iter().enumerate() {
+                let z = &particles[2 * p..2 * p + 2];
+                let want: f64 = (2..7).map(|t| target.log_likelihood::<f64>(z, t)).sum();
+                // f64: the same sums reordered (≪ 1e-10). f32: outputs carry ~1e-6 relative
+                // error, which σ ≥ 0.1 and residuals of a few units turn into ≲ 1e-3 per term.
+                let tol = if precision == Precision::F64 {
+                    1e-10
+                } else {
+                    5e-3
+                };
+                assert!(
+                    (g - want).abs() <= tol * want.abs().max(1.0),
+                    "{precision:?} particle {p}: {g} vs {want}"
+                );
+            }
+        }
     }
 }

@@ -2,7 +2,7 @@
 
 use super::graph::GraphNet;
 use super::mlp::Mlp;
-use super::{Batch, BatchGrads, BindError, IoDims, Network, ParamLayout, Sample};
+use super::{Batch, BatchGrads, BindError, IoDims, LatentGrid, Network, ParamLayout, Sample};
 use crate::scalar::Scalar;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -78,6 +78,13 @@ impl Network for Architecture {
         match self {
             Architecture::Mlp(n) => n.forward_batch(params, batch, out),
             Architecture::Graph(n) => n.forward_batch(params, batch, out),
+        }
+    }
+
+    fn forward_latent_grid(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f64>) {
+        match self {
+            Architecture::Mlp(n) => n.forward_latent_grid(params, grid, out),
+            Architecture::Graph(n) => n.forward_latent_grid(params, grid, out),
         }
     }
 

@@ -29,6 +29,9 @@ pub(crate) trait Real:
     fn from_f64(v: f64) -> Self;
     /// The exact `f64` value.
     fn to_f64(self) -> f64;
+    /// `self · a + b` with one rounding (an FMA instruction where the CPU has one; a correctly
+    /// rounded software FMA otherwise, so every machine gets the same bits).
+    fn mul_add(self, a: Self, b: Self) -> Self;
     /// `C ← A·B + β·C` with β = 1 when `accumulate`, else 0, on matrixmultiply's kernels.
     fn packed_gemm(
         dims: (usize, usize, usize),
@@ -77,6 +80,9 @@ macro_rules! impl_real {
             }
             fn to_f64(self) -> f64 {
                 f64::from(self)
+            }
+            fn mul_add(self, a: $t, b: $t) -> $t {
+                <$t>::mul_add(self, a, b)
             }
             /// One of the workspace's two unsafe calls (`dgemm` and `sgemm`, written once here).
             #[allow(unsafe_code)]
@@ -193,6 +199,88 @@ pub(crate) fn gemm_strided<T: Real>(
         accumulate,
         (c, stride(n), 1),
     );
+}
+
+/// Columns of C one register block of [`gemm_few_rows`] produces: four 512-bit vectors of `f32`
+/// per row, so that two rows give eight independent multiply–add chains (enough to hide the
+/// FMA latency on both ports).
+const FEW_ROWS_LANES: usize = 64;
+
+/// `C = A·B` for an `A` of at most four rows (`m × k`, row stride `lda`), `B` `k × n` and `C`
+/// `m × n` contiguous — e.g. an output layer of two units, for which a packed kernel's 16-row
+/// tiles would be mostly padding. Each block of 16 columns of `C` is accumulated in registers
+/// over the whole of `k`, in order `p = 0, 1, …` with fused multiply–adds; the last partial
+/// block likewise.
+pub(crate) fn gemm_few_rows<T: Real>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    lda: usize,
+    b: &[T],
+    c: &mut [T],
+) {
+    assert!(
+        m <= 4 && lda >= k,
+        "gemm_few_rows: {m} rows, row stride {lda} < k {k}"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    let (a, b, c) = (&a[..(m - 1) * lda + k], &b[..k * n], &mut c[..m * n]);
+    match m {
+        1 => few_rows::<T, 1>(n, k, a, lda, b, c),
+        2 => few_rows::<T, 2>(n, k, a, lda, b, c),
+        3 => few_rows::<T, 3>(n, k, a, lda, b, c),
+        _ => few_rows::<T, 4>(n, k, a, lda, b, c),
+    }
+}
+
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn few_rows<T: Real, const M: usize>(
+    n: usize,
+    k: usize,
+    a: &[T],
+    lda: usize,
+    b: &[T],
+    c: &mut [T],
+) {
+    const L: usize = FEW_ROWS_LANES;
+    let mut c0 = 0;
+    while c0 + L <= n {
+        let mut acc = [[T::ZERO; L]; M];
+        for p in 0..k {
+            let row: &[T; L] = b[p * n + c0..p * n + c0 + L]
+                .try_into()
+                .expect("block of L columns");
+            for (i, acc_i) in acc.iter_mut().enumerate() {
+                let w = a[i * lda + p];
+                for (v, &x) in acc_i.iter_mut().zip(row) {
+                    *v = w.mul_add(x, *v);
+                }
+            }
+        }
+        for (i, acc_i) in acc.iter().enumerate() {
+            c[i * n + c0..i * n + c0 + L].copy_from_slice(acc_i);
+        }
+        c0 += L;
+    }
+    let rest = n - c0;
+    if rest > 0 {
+        let mut acc = [[T::ZERO; L]; M];
+        for p in 0..k {
+            let row = &b[p * n + c0..p * n + n];
+            for (i, acc_i) in acc.iter_mut().enumerate() {
+                let w = a[i * lda + p];
+                for (v, &x) in acc_i.iter_mut().zip(row) {
+                    *v = w.mul_add(x, *v);
+                }
+            }
+        }
+        for (i, acc_i) in acc.iter().enumerate() {
+            c[i * n + c0..i * n + n].copy_from_slice(&acc_i[..rest]);
+        }
+    }
 }
 
 /// One dense layer on a batch: `Y = act(W·X + b·1ᵀ)` with `W` `m × k` (contiguous), `X`
@@ -318,6 +406,39 @@ fn bias_relu_with_mask<T: Real>(bias: &[T], n: usize, c: &mut [T], d: &mut [T]) 
     }
 }
 
+/// Adds a latent-grid layer's context and latent terms to its per-pair product `y`
+/// (`m × n_t·n_z`, column `t·n_z + p`), then applies ReLU when `relu`:
+/// `y[i][t·n_z + p] ← y[i][t·n_z + p] + (c[i][t] + d_t[i][p])`, where `c` is `m × n_t` and
+/// `d_t` is block `latent_of[t]` (`m × n_z`) of `latent_terms`.
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn add_grid_terms<T: Real>(
+    (m, n_t, n_z): (usize, usize, usize),
+    y: &mut [T],
+    context_terms: &[T],
+    latent_terms: &[T],
+    latent_of: &[usize],
+    relu: bool,
+) {
+    let n = n_t * n_z;
+    for i in 0..m {
+        let y_i = &mut y[i * n..(i + 1) * n];
+        for ((t, y_it), &b) in y_i.chunks_exact_mut(n_z).enumerate().zip(latent_of) {
+            let c = context_terms[i * n_t + t];
+            let d = &latent_terms[(b * m + i) * n_z..(b * m + i + 1) * n_z];
+            if relu {
+                for (v, &dv) in y_it.iter_mut().zip(d) {
+                    let pre = *v + (c + dv);
+                    *v = if pre > T::ZERO { pre } else { T::ZERO };
+                }
+            } else {
+                for (v, &dv) in y_it.iter_mut().zip(d) {
+                    *v += c + dv;
+                }
+            }
+        }
+    }
+}
+
 /// The activation in place; the smooth ones evaluate the `f64` function and round (exact for
 /// `f64`). ReLU is one branch-free, vectorised pass.
 pub(crate) fn activate<T: Real>(act: Activation, y: &mut [T]) {
@@ -413,6 +534,40 @@ mod tests {
             gemm(m, n, k, &a, lda, &b, &mut c, false);
             for i in 0..m * n {
                 assert!((c[i] - want[i]).abs() < 1e-13);
+            }
+        }
+    }
+
+    #[test]
+    fn few_rows_matches_naive_in_both_precisions() {
+        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(3);
+        for &(m, n, k) in &[
+            (1, 1, 1),
+            (2, 64, 66),
+            (2, 1344, 64),
+            (3, 70, 5),
+            (4, 129, 17),
+        ] {
+            let lda = k + 3;
+            let a = rand_vec(&mut rng, m * lda);
+            let b = rand_vec(&mut rng, k * n);
+            let want = naive(m, n, k, &a, lda, &b);
+            let mut c = vec![f64::NAN; m * n];
+            gemm_few_rows(m, n, k, &a, lda, &b, &mut c);
+            for i in 0..m * n {
+                // ≤ 66 products of numbers in [-1, 1]: rounding differences ≪ 1e-12.
+                assert!((c[i] - want[i]).abs() < 1e-12, "{m}×{n}×{k} at {i}");
+            }
+            let a32: Vec<f32> = a.iter().map(|&v| v as f32).collect();
+            let b32: Vec<f32> = b.iter().map(|&v| v as f32).collect();
+            let mut c32 = vec![f32::NAN; m * n];
+            gemm_few_rows(m, n, k, &a32, lda, &b32, &mut c32);
+            for i in 0..m * n {
+                // f32 inputs and sums: 66 terms × 6e-8 relative rounding each < 1e-5.
+                assert!(
+                    (f64::from(c32[i]) - want[i]).abs() < 1e-5,
+                    "f32 {m}×{n}×{k} at {i}"
+                );
             }
         }
     }

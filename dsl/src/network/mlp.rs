@@ -5,7 +5,8 @@ use super::activation::Activation;
 use super::dense::{Dense, Layer, Stack, Tape};
 use super::kernel::{self, Real};
 use super::{
-    Batch, BatchGrads, BindError, IoDims, Network, ObjectCount, ParamLayout, Precision, Sample,
+    Batch, BatchGrads, BindError, IoDims, LatentGrid, Network, ObjectCount, ParamLayout, Precision,
+    Sample,
 };
 use crate::scalar::Scalar;
 use rand::Rng;
@@ -172,6 +173,34 @@ struct Scratch {
     g: Vec<f64>,
     dx0: Vec<f64>,
     dextra: Vec<f64>,
+    grid: GridScratch<f64>,
+    grid32: GridScratch<f32>,
+}
+
+/// One layer's context and latent terms in a latent-grid pass.
+#[derive(Debug, Default)]
+struct GridTerms<T> {
+    /// The context term (bias included), `width × n_contexts`.
+    context: Vec<T>,
+    /// The latent term per object slot, then per context with several varying slots their
+    /// sum; each block `width × n_latents`.
+    latent: Vec<T>,
+    /// Whether the layer reads latents at all.
+    reads_latents: bool,
+}
+
+/// Buffers of the latent-grid pass ([`Mlp::grid_pass`]).
+#[derive(Debug, Default)]
+struct GridScratch<T> {
+    /// Context inputs with the varying slots zeroed, feature-major `in0 × n_contexts`.
+    contexts: Vec<T>,
+    /// The varying latents, feature-major `d × n_latents`.
+    latents: Vec<T>,
+    /// Per layer, the parts of the pre-activation that depend on the context or the latent only.
+    terms: Vec<GridTerms<T>>,
+    /// Hidden layers, ping-pong, `width × pairs` (column `t·n_latents + p`).
+    hidden: Vec<T>,
+    next: Vec<T>,
 }
 
 thread_local! {
@@ -219,6 +248,177 @@ impl Mlp {
         }
         .forward(params, extra_rows, tape, for_adjoint);
         layers
+    }
+}
+
+impl Mlp {
+    /// The outputs at every pair of `grid`, feature-major `outputs × pairs` in `s.hidden`.
+    ///
+    /// Layer `l`'s pre-activation at pair `(t, p)` is `W_h·h(t, p) + c(t) + d(p)`: the weights
+    /// on the previous hidden layer times its value, plus a context term `c` (bias and the
+    /// fixed objects' inputs) and a latent term `d` (the weights on the varying slots times
+    /// `z_p`). Only the first is per pair, so the first layer needs no per-pair product at all
+    /// and later layers multiply the hidden width only.
+    fn grid_pass<T: Real>(&self, params: &[T], grid: &LatentGrid<'_>, s: &mut GridScratch<T>) {
+        let io = self.io();
+        let (k, extra, in0) = self.shape();
+        let d = io.latent;
+        let (g, kf, kl) = (io.globals, k * io.object_features, k * d);
+        let ctx = grid.contexts;
+        let (n_t, n_z) = (ctx.len(), grid.n_latents());
+        let n = n_t * n_z;
+        debug_assert_eq!(ctx.total_objects(), n_t * k, "Mlp grid object count");
+        s.contexts.clear();
+        s.contexts.resize(in0 * n_t, T::ZERO);
+        transpose_into(n_t, g, &ctx.globals, &mut s.contexts[..g * n_t]);
+        transpose_into(
+            n_t,
+            kf,
+            &ctx.objects,
+            &mut s.contexts[g * n_t..(g + kf) * n_t],
+        );
+        transpose_into(n_t, kl, &ctx.latents, &mut s.contexts[(g + kf) * n_t..]);
+        let mut used = vec![false; k];
+        for (t, slots) in grid.slots.iter().enumerate().take(n_t) {
+            for &slot in slots {
+                used[slot] = true;
+                for j in 0..d {
+                    s.contexts[(g + kf + slot * d + j) * n_t + t] = T::ZERO;
+                }
+            }
+        }
+        s.latents.clear();
+        s.latents.resize(d * n_z, T::ZERO);
+        transpose_into(n_z, d, grid.latents, &mut s.latents);
+        // Which block of a layer's latent terms each context adds: its slot's; for a context with
+        // several varying slots, a block after the k slots' holding their sum; for one with
+        // none, the all-zero last block.
+        let mut sums: Vec<&[usize]> = Vec::new();
+        let mut latent_of: Vec<usize> = grid
+            .slots
+            .iter()
+            .take(n_t)
+            .map(|slots| match slots.as_slice() {
+                [] => usize::MAX,
+                [slot] => *slot,
+                many => {
+                    sums.push(many);
+                    k + sums.len() - 1
+                }
+            })
+            .collect();
+        let zero_block = k + sums.len();
+        latent_of
+            .iter_mut()
+            .filter(|b| **b == usize::MAX)
+            .for_each(|b| *b = zero_block);
+        let no_latent = vec![zero_block; n_t];
+        let layers = self.layers();
+        let n_layers = layers.len();
+        s.terms.resize_with(n_layers, Default::default);
+        for (l, layer) in layers.iter().enumerate() {
+            let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
+            let p = &params[layer.offset..layer.offset + layer.dense.n_params()];
+            let (w, bias) = (layer.dense.weights(p), layer.dense.bias(p));
+            // Columns of W that read latents: the first layer's latent block, or the re-injected
+            // rows after the hidden ones.
+            let latent_col = if l == 0 { g + kf } else { inputs - extra };
+            let reads_latents = d > 0 && if l == 0 { kl > 0 } else { extra > 0 };
+            let terms = &mut s.terms[l];
+            terms.context.clear();
+            terms.context.resize(m * n_t, T::ZERO);
+            if l == 0 {
+                kernel::gemm(
+                    m,
+                    n_t,
+                    in0,
+                    w,
+                    inputs,
+                    &s.contexts,
+                    &mut terms.context,
+                    false,
+                );
+            } else if reads_latents {
+                let fixed = &s.contexts[(g + kf) * n_t..];
+                kernel::gemm(
+                    m,
+                    n_t,
+                    kl,
+                    &w[latent_col..],
+                    inputs,
+                    fixed,
+                    &mut terms.context,
+                    false,
+                );
+            }
+            for (row, &b) in terms.context.chunks_exact_mut(n_t).zip(bias) {
+                row.iter_mut().for_each(|v| *v += b);
+            }
+            let block = m * n_z;
+            terms.latent.clear();
+            terms.latent.resize((zero_block + 1) * block, T::ZERO);
+            terms.reads_latents = reads_latents;
+            if reads_latents {
+                for slot in (0..k).filter(|&slot| used[slot]) {
+                    kernel::gemm(
+                        m,
+                        n_z,
+                        d,
+                        &w[latent_col + slot * d..],
+                        inputs,
+                        &s.latents,
+                        &mut terms.latent[slot * block..(slot + 1) * block],
+                        false,
+                    );
+                }
+                let (single, summed) = terms.latent.split_at_mut(k * block);
+                for (sum, slots) in summed.chunks_exact_mut(block).zip(&sums) {
+                    for &slot in slots.iter() {
+                        let term = &single[slot * block..(slot + 1) * block];
+                        for (a, &b) in sum.iter_mut().zip(term) {
+                            *a += b;
+                        }
+                    }
+                }
+            }
+        }
+        for (l, layer) in layers.iter().enumerate() {
+            let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
+            let p = &params[layer.offset..layer.offset + layer.dense.n_params()];
+            let w = layer.dense.weights(p);
+            let hidden_width = inputs - if l == 0 { 0 } else { extra };
+            let latent_of_layer = |l: usize| {
+                if s.terms[l].reads_latents {
+                    &latent_of[..]
+                } else {
+                    &no_latent[..]
+                }
+            };
+            // Every entry is written below (by the product, or zeroed for the first layer).
+            if s.next.len() < m * n {
+                s.next.resize(m * n, T::ZERO);
+            }
+            if l == 0 {
+                s.next[..m * n].fill(T::ZERO);
+            } else if m <= 4 {
+                kernel::gemm_few_rows(m, n, hidden_width, w, inputs, &s.hidden, &mut s.next);
+            } else {
+                kernel::gemm(m, n, hidden_width, w, inputs, &s.hidden, &mut s.next, false);
+            }
+            let relu = layer.act == super::Activation::Relu;
+            kernel::add_grid_terms(
+                (m, n_t, n_z),
+                &mut s.next,
+                &s.terms[l].context,
+                &s.terms[l].latent,
+                latent_of_layer(l),
+                relu,
+            );
+            if !relu {
+                kernel::activate(layer.act, &mut s.next[..m * n]);
+            }
+            std::mem::swap(&mut s.hidden, &mut s.next);
+        }
     }
 }
 
@@ -338,6 +538,34 @@ impl Network for Mlp {
                         self.forward_tape(&s.params32, batch, &mut s.tape32, &mut s.extra32, false);
                     let y = s.tape32.output(&layers);
                     kernel::transpose_convert(o, batch.len(), y, batch.len(), out);
+                }
+            }
+        });
+    }
+
+    /// Per layer, the context-only and latent-only parts of the pre-activation are computed once
+    /// per context and once per latent; only the product with the previous hidden layer is per
+    /// pair. Values agree with [`forward_batch`](Network::forward_batch) up to the rounding of
+    /// the reordered sums.
+    fn forward_latent_grid(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f64>) {
+        with_scratch(|s| {
+            let o = self.io().outputs;
+            let n = grid.len();
+            out.clear();
+            out.resize(n * o, 0.0);
+            if n == 0 {
+                return;
+            }
+            match self.forward_precision {
+                Precision::F64 => {
+                    self.grid_pass(params, grid, &mut s.grid);
+                    kernel::transpose(o, n, &s.grid.hidden, n, out);
+                }
+                Precision::F32 => {
+                    s.params32.clear();
+                    s.params32.extend(params.iter().map(|&v| v as f32));
+                    self.grid_pass(&s.params32, grid, &mut s.grid32);
+                    kernel::transpose_convert(o, n, &s.grid32.hidden, n, out);
                 }
             }
         });

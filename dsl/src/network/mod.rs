@@ -216,6 +216,62 @@ impl Batch {
     }
 }
 
+/// Every pairing of one varying object's latent vectors with a set of contexts — the inputs of
+/// an SMC likelihood, where each particle `z_p` meets every past observation `t`.
+///
+/// Context `t` is sample `t` of `contexts`; the objects at positions `slots[t]` of that sample
+/// take the varying latent (their latent rows in `contexts` are ignored), the others keep theirs.
+/// Pair `(t, p)` is context `t` with `z_p` (row `p` of `latents`, row-major `n_latents × d`).
+#[derive(Clone, Copy, Debug)]
+pub struct LatentGrid<'a> {
+    /// One sample per context.
+    pub contexts: &'a Batch,
+    /// Per context, the object positions that take the varying latent.
+    pub slots: &'a [Vec<usize>],
+    /// The varying latents, row-major `n_latents × latent_dim`.
+    pub latents: &'a [f64],
+}
+
+impl LatentGrid<'_> {
+    /// Number of varying latent vectors.
+    pub fn n_latents(&self) -> usize {
+        self.latents
+            .len()
+            .checked_div(self.contexts.latent_dim())
+            .unwrap_or(0)
+    }
+
+    /// Number of (context, latent) pairs.
+    pub fn len(&self) -> usize {
+        self.contexts.len() * self.n_latents()
+    }
+
+    /// Whether there are no pairs.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Every pair as one batch: sample `t·n_latents + p` is context `t` with `z_p`.
+    pub fn to_batch(&self) -> Batch {
+        let d = self.contexts.latent_dim();
+        let c = self.contexts;
+        let mut batch = Batch::new(c.globals_dim(), c.object_dim(), d);
+        let mut latents = Vec::new();
+        for (t, slots) in self.slots.iter().enumerate().take(c.len()) {
+            let sample = c.sample(t);
+            for z in self.latents.chunks_exact(d.max(1)).take(self.n_latents()) {
+                latents.clear();
+                latents.extend_from_slice(sample.latents);
+                for &s in slots {
+                    latents[s * d..(s + 1) * d].copy_from_slice(z);
+                }
+                batch.push_objects(sample.globals, sample.objects, &latents, sample.n_objects);
+            }
+        }
+        batch
+    }
+}
+
 /// Gradients of a scalar loss with respect to everything a batch touched.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct BatchGrads {
@@ -345,6 +401,16 @@ pub trait Network: Clone + Debug + Send + Sync {
         for i in 0..batch.len() {
             out.extend(self.forward(params, &batch.sample(i)));
         }
+    }
+
+    /// Outputs at every pair of `grid`, row-major with row `t·n_latents + p` for context `t`
+    /// and latent `p` (the row order of [`LatentGrid::to_batch`]).
+    ///
+    /// The default runs [`forward_batch`](Network::forward_batch) on the full batch. The MLP
+    /// overrides it to compute each layer's context-only and latent-only terms once rather than
+    /// once per pair.
+    fn forward_latent_grid(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f64>) {
+        self.forward_batch(params, &grid.to_batch(), out);
     }
 
     /// Reverse pass. Computes the batch's outputs, asks `cotangent(outputs, d_outputs)` for
