@@ -707,13 +707,20 @@ fn binding_checks_dimensions() {
 #[test]
 fn latent_grid_pass_equals_the_full_batch() {
     let mut r = rng(40);
-    for (case, (act, reinject, outputs, precision)) in [
-        (Activation::Relu, true, 2, Precision::F64),
-        (Activation::Relu, true, 2, Precision::F32),
-        (Activation::Tanh, true, 1, Precision::F64),
-        (Activation::Softplus, false, 3, Precision::F64),
-        (Activation::Relu, false, 6, Precision::F32),
-        (Activation::Sigmoid, true, 5, Precision::F64),
+    // The f32 ReLU cases with a first width of 8 or 16 and ≤ 2 outputs take the fused tail
+    // (where the CPU has AVX-512): from the first layer's terms for two hidden layers, from the
+    // hidden layer in memory for three.
+    for (case, (act, reinject, hidden, outputs, precision)) in [
+        (Activation::Relu, true, vec![7, 19], 2, Precision::F64),
+        (Activation::Relu, true, vec![7, 19], 2, Precision::F32),
+        (Activation::Relu, true, vec![16, 19], 2, Precision::F32),
+        (Activation::Relu, false, vec![8, 20], 1, Precision::F32),
+        (Activation::Relu, true, vec![5, 16, 12], 2, Precision::F32),
+        (Activation::Relu, true, vec![5, 16, 12], 2, Precision::F64),
+        (Activation::Tanh, true, vec![7, 19], 1, Precision::F64),
+        (Activation::Softplus, false, vec![7, 19], 3, Precision::F64),
+        (Activation::Relu, false, vec![7, 19], 6, Precision::F32),
+        (Activation::Sigmoid, true, vec![7, 19], 5, Precision::F64),
     ]
     .into_iter()
     .enumerate()
@@ -725,7 +732,7 @@ fn latent_grid_pass_equals_the_full_batch() {
             objects: ObjectCount::Exactly(2),
             outputs,
         };
-        let mut net = Mlp::new([7, 19])
+        let mut net = Mlp::new(hidden)
             .activation(act)
             .forward_precision(precision);
         if reinject {
