@@ -61,8 +61,8 @@ enum BenchCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
-    /// Measured f64 multiply–add peak of this machine and the arithmetic floor it puts under
-    /// `train-step` and `smc-update`.
+    /// Measured f64 and f32 multiply–add peak of this machine and the arithmetic floor it puts
+    /// under `train-step` and `smc-update`.
     Peak,
     /// Stability checks per second, closed form and rapier.
     Stability {
