@@ -8,7 +8,8 @@
 use crate::distributions::{
     Bernoulli as BernoulliDist, bernoulli_logit_log_prob, normal_log_density,
 };
-use crate::scalar::{Dual64, Scalar, sigmoid};
+use crate::scalar::{Dual64, Scalar, exp_vectorisable, sigmoid};
+use multiversion::multiversion;
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -165,6 +166,20 @@ pub trait Likelihood: Clone + Debug + Send + Sync {
         }
         mixture.value()
     }
+    /// [`log_mean_likelihood`](Likelihood::log_mean_likelihood) for many rows at once: `out[r]`
+    /// for outcome `ys[r]`, where `members[m]` holds member m's outputs row-major
+    /// (`rows × n_outputs`). The default loops over rows; the Gaussian head runs vectorised
+    /// passes over blocks of rows.
+    fn log_mean_likelihood_rows(&self, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
+        let k = self.n_outputs().max(1);
+        let mut pair = vec![0.0; members.len() * k];
+        for (r, (o, &y)) in out.iter_mut().zip(ys).enumerate() {
+            for (dst, member) in pair.chunks_exact_mut(k).zip(members) {
+                dst.copy_from_slice(&member[r * k..(r + 1) * k]);
+            }
+            *o = self.log_mean_likelihood(&pair, y);
+        }
+    }
     /// log p(y | outputs) and its gradient w.r.t. the outputs (written into `grad`).
     /// The default uses one forward-mode pass per output.
     fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
@@ -266,6 +281,66 @@ impl Bernoulli {
     }
 }
 
+/// Rows per block of [`gaussian_mixture_rows`].
+const MIXTURE_BLOCK: usize = 64;
+
+/// [`Gaussian::log_mean_likelihood_rows`]: per block of rows, one pass per member computes
+/// `q_m = −½((y − μ_m)/σ_m)²`, `1/σ_m` and the running maximum of `q`; a second adds
+/// `e^{q_m − max}/σ_m`. Both vectorise.
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn gaussian_mixture_rows(scale: GaussianScale, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
+    const B: usize = MIXTURE_BLOCK;
+    let k = match scale {
+        GaussianScale::Heteroscedastic { .. } => 2,
+        GaussianScale::Fixed { .. } => 1,
+    };
+    let log_norm = (members.len() as f64).ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
+    let mut q = vec![0.0; members.len() * B];
+    let mut inv_sigma = vec![0.0; members.len() * B];
+    for (block, (ys, out)) in ys.chunks(B).zip(out.chunks_mut(B)).enumerate() {
+        let (start, len) = (block * B, ys.len());
+        let mut shift = [f64::NEG_INFINITY; B];
+        for (m, member) in members.iter().enumerate() {
+            let o = &member[start * k..(start + len) * k];
+            let (q_m, w_m) = (
+                &mut q[m * B..m * B + len],
+                &mut inv_sigma[m * B..m * B + len],
+            );
+            for l in 0..len {
+                let sigma = match scale {
+                    GaussianScale::Heteroscedastic { min_scale } => {
+                        exp_vectorisable(o[l * k + 1]) + min_scale
+                    }
+                    GaussianScale::Fixed { sigma } => sigma,
+                };
+                let u = (ys[l] - o[l * k]) / sigma;
+                q_m[l] = -0.5 * u * u;
+                w_m[l] = 1.0 / sigma;
+                if q_m[l] > shift[l] {
+                    shift[l] = q_m[l];
+                }
+            }
+        }
+        let mut sum = [0.0; B];
+        for m in 0..members.len() {
+            let (q_m, w_m) = (&q[m * B..m * B + len], &inv_sigma[m * B..m * B + len]);
+            for l in 0..len {
+                // A zero-density member adds nothing (and −∞ − −∞ would be NaN).
+                if q_m[l] != f64::NEG_INFINITY {
+                    sum[l] += w_m[l] * exp_vectorisable(q_m[l] - shift[l]);
+                }
+            }
+        }
+        for l in 0..len {
+            out[l] = if shift[l] == f64::NEG_INFINITY && !sum[l].is_nan() {
+                f64::NEG_INFINITY
+            } else {
+                shift[l] + sum[l].ln() - log_norm
+            };
+        }
+    }
+}
+
 /// `ln[(1/M) Σ_m c_m e^{x_m}]` accumulated in one pass (the running maximum of `x` is the
 /// shift that keeps the sum in range; it changes rarely, so each term costs about one
 /// exponential).
@@ -348,6 +423,11 @@ impl Likelihood for Gaussian {
             mixture.add(-0.5 * u * u, sigma.recip());
         }
         mixture.value() - 0.5 * (2.0 * std::f64::consts::PI).ln()
+    }
+    /// The same mixture as [`log_mean_likelihood`](Likelihood::log_mean_likelihood), shifted by
+    /// each row's largest `q_m` (rather than a running one), with a vectorisable exponential.
+    fn log_mean_likelihood_rows(&self, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
+        gaussian_mixture_rows(self.scale, members, ys, out);
     }
     fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
         let sigma = self.sigma(outputs);
@@ -451,6 +531,9 @@ impl Likelihood for Outcome {
     fn log_mean_likelihood(&self, outputs: &[f64], y: f64) -> f64 {
         dispatch!(self, l => l.log_mean_likelihood(outputs, y))
     }
+    fn log_mean_likelihood_rows(&self, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
+        dispatch!(self, l => l.log_mean_likelihood_rows(members, ys, out))
+    }
     fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
         dispatch!(self, l => l.log_likelihood_and_grad(outputs, y, grad))
     }
@@ -502,6 +585,52 @@ mod tests {
         let two = g.log_mean_likelihood(&[0.0, f64::INFINITY], 0.0);
         assert!((two - (one - 2f64.ln())).abs() < 1e-15);
         assert!(g.log_mean_likelihood(&[f64::NAN, 0.0], 0.0).is_nan());
+    }
+
+    /// The batched mixture equals the per-row one for every head, over several blocks of rows,
+    /// including rows with a zero-density member, an all-zero row and a NaN row.
+    #[test]
+    fn log_mean_likelihood_rows_equals_per_row() {
+        let heads = [
+            Outcome::from(Gaussian::heteroscedastic()),
+            Outcome::from(Gaussian::fixed(0.3)),
+            Outcome::from(Bernoulli::logits()),
+        ];
+        for head in heads {
+            let k = head.n_outputs();
+            let rows = 150;
+            let mut members: Vec<Vec<f64>> = (0..4)
+                .map(|m| {
+                    (0..rows * k)
+                        .map(|i| (((i + 31 * m) * 7919) % 23) as f64 * 0.3 - 3.0)
+                        .collect()
+                })
+                .collect();
+            members[1][5 * k] = f64::INFINITY;
+            for member in &mut members {
+                member[9 * k] = f64::INFINITY;
+            }
+            members[2][17 * k] = f64::NAN;
+            let ys: Vec<f64> = (0..rows).map(|r| (r % 2) as f64).collect();
+            let views: Vec<&[f64]> = members.iter().map(Vec::as_slice).collect();
+            let mut got = vec![0.0; rows];
+            head.log_mean_likelihood_rows(&views, &ys, &mut got);
+            for r in 0..rows {
+                let pair: Vec<f64> = members
+                    .iter()
+                    .flat_map(|m| m[r * k..(r + 1) * k].to_vec())
+                    .collect();
+                let want = head.log_mean_likelihood(&pair, ys[r]);
+                // Shifted by the row maximum instead of a running one, and a 1-ulp exponential:
+                // ≈ 1e-15 relative.
+                let close = (got[r] - want).abs() <= 1e-12 * want.abs().max(1.0);
+                assert!(
+                    close || got[r] == want || (got[r].is_nan() && want.is_nan()),
+                    "{head:?} row {r}: {} vs {want}",
+                    got[r]
+                );
+            }
+        }
     }
 
     /// The hand-written gradients equal forward mode (the trait's default) for every head.

@@ -93,3 +93,84 @@ mod tests {
         }
     }
 }
+
+/// `e^x` for `f64` in straight-line code that LLVM vectorises (libm's `exp` is an opaque call):
+/// Cody–Waite reduction `x = k ln 2 + r`, |r| ≤ ln 2 / 2, a degree-13 Taylor polynomial in `r`
+/// (truncation error < 1e-17 relative) by fused multiply–adds, and `2^k` applied in two exact
+/// halves so that overflow, underflow and subnormal results come out right. Within 1 ulp of
+/// libm's `exp` over the whole finite range (the test sweeps it); NaN gives NaN, ±∞ give ∞ and
+/// 0. Every operation is correctly rounded (software FMA where the CPU has none), so results are
+/// the same on every machine.
+#[inline(always)]
+pub(crate) fn exp_vectorisable(x: f64) -> f64 {
+    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    // Beyond these e^x is ∞ or 0 in f64; clamping keeps k in range (NaN passes through).
+    let x = x.clamp(-746.0, 710.0);
+    let k = (x * std::f64::consts::LOG2_E).round_ties_even();
+    let r = (-k).mul_add(LN2_LO, (-k).mul_add(LN2_HI, x));
+    // 1/n! for n = 13 down to 2.
+    const C: [f64; 12] = [
+        1.605_904_383_682_161_3e-10,
+        2.087_675_698_786_81e-9,
+        2.505_210_838_544_172e-8,
+        2.755_731_922_398_589e-7,
+        2.755_731_922_398_589_3e-6,
+        2.480_158_730_158_73e-5,
+        1.984_126_984_126_984e-4,
+        1.388_888_888_888_889e-3,
+        8.333_333_333_333_333e-3,
+        4.166_666_666_666_666_4e-2,
+        1.666_666_666_666_666_6e-1,
+        0.5,
+    ];
+    let mut p = C[0];
+    for &c in &C[1..] {
+        p = p.mul_add(r, c);
+    }
+    let p = p.mul_add(r, 1.0).mul_add(r, 1.0);
+    // NaN rounds to NaN and casts to 0: the scale is then 1 and p is NaN.
+    let k = k as i64;
+    let (k1, k2) = (k >> 1, k - (k >> 1));
+    let pow2 = |e: i64| f64::from_bits(((e + 1023) as u64) << 52);
+    p * pow2(k1) * pow2(k2)
+}
+
+#[cfg(test)]
+mod exp_tests {
+    use super::exp_vectorisable;
+
+    /// Within 1 ulp of libm's `exp` across the whole finite range, with the special values
+    /// right.
+    #[test]
+    fn exp_matches_libm() {
+        let mut worst = 0.0f64;
+        let n = 200_000;
+        for i in 0..=n {
+            let x = -745.0 + 1454.7 * i as f64 / n as f64;
+            let (got, want) = (exp_vectorisable(x), x.exp());
+            if want == 0.0 || want.is_infinite() {
+                assert_eq!(got, want, "{x}");
+                continue;
+            }
+            // Relative to the spacing of f64 at `want` (subnormals: absolute, one ulp 5e-324).
+            let ulp = (f64::from_bits(want.to_bits() + 1) - want).max(f64::from_bits(1));
+            worst = worst.max((got - want).abs() / ulp);
+        }
+        assert!(worst <= 1.0, "worst error {worst} ulp");
+        for x in [
+            -1e-300f64, 0.0, 1e-300, 1e-10, 0.5, -0.5, 1.0, 700.0, -700.0, -740.0,
+        ] {
+            let ulp = f64::EPSILON * x.exp();
+            assert!(
+                (exp_vectorisable(x) - x.exp()).abs() <= ulp.max(f64::from_bits(1)),
+                "{x}"
+            );
+        }
+        assert_eq!(exp_vectorisable(f64::NEG_INFINITY), 0.0);
+        assert_eq!(exp_vectorisable(f64::INFINITY), f64::INFINITY);
+        assert_eq!(exp_vectorisable(710.0), f64::INFINITY);
+        assert!(exp_vectorisable(f64::NAN).is_nan());
+        assert_eq!(exp_vectorisable(0.0), 1.0);
+    }
+}

@@ -170,7 +170,6 @@ impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
             return;
         }
         let net = self.model.net();
-        let n_out = net.io().outputs;
         // Every (observation, particle) pair, with the new object's slots taking the particle.
         let mut contexts = Batch::for_dims(&net.io());
         let mut slots = Vec::with_capacity(n_t);
@@ -189,18 +188,18 @@ impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
         for (k, outputs) in member_outputs.iter_mut().enumerate() {
             net.forward_latent_grid(self.model.member_params(k), &grid, outputs);
         }
-        let mut pair = vec![0.0; m * n_out];
+        // Grid row t·n_p + p is observation t with particle p.
+        let ys: Vec<f64> = (0..n_t * n_p)
+            .map(|r| self.obs[range.start + r / n_p].y)
+            .collect();
+        let members: Vec<&[f64]> = member_outputs.iter().map(Vec::as_slice).collect();
+        let mut by_row = vec![0.0; n_t * n_p];
+        self.model
+            .outcome()
+            .log_mean_likelihood_rows(&members, &ys, &mut by_row);
         let mut values = vec![0.0; n_p * n_t]; // [particle][observation]
-        for t in 0..n_t {
-            let y = self.obs[range.start + t].y;
-            for p in 0..n_p {
-                // Grid row t·n_p + p is observation t with particle p.
-                let row = (t * n_p + p) * n_out;
-                for (dst, outputs) in pair.chunks_exact_mut(n_out).zip(&member_outputs) {
-                    dst.copy_from_slice(&outputs[row..row + n_out]);
-                }
-                values[p * n_t + t] = self.model.outcome().log_mean_likelihood(&pair, y);
-            }
+        for (r, &v) in by_row.iter().enumerate() {
+            values[(r % n_p) * n_t + r / n_p] = v;
         }
         // Summed over observations in order, per particle.
         for (o, row) in out.iter_mut().zip(values.chunks_exact(n_t)) {
