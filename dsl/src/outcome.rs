@@ -543,16 +543,20 @@ impl Likelihood for Outcome {
 mod tests {
     use super::*;
 
+    /// One head of each kind (and scale model).
+    fn every_head() -> [Outcome; 3] {
+        [
+            Outcome::from(Gaussian::heteroscedastic()),
+            Outcome::from(Gaussian::fixed(0.3)),
+            Outcome::from(Bernoulli::logits()),
+        ]
+    }
+
     /// The one-pass ensemble mixture equals the log-sum-exp of the members' log-likelihoods,
     /// and the Gaussian's logarithm-saving form equals the default.
     #[test]
     fn log_mean_likelihood_is_the_mixture() {
-        let heads = [
-            Outcome::from(Gaussian::heteroscedastic()),
-            Outcome::from(Gaussian::fixed(0.3)),
-            Outcome::from(Bernoulli::logits()),
-        ];
-        for head in heads {
+        for head in every_head() {
             let k = head.n_outputs();
             // Members far apart, so the shift changes and some terms are ≪ the largest.
             let outputs: Vec<f64> = (0..5 * k)
@@ -591,12 +595,7 @@ mod tests {
     /// including rows with a zero-density member, an all-zero row and a NaN row.
     #[test]
     fn log_mean_likelihood_rows_equals_per_row() {
-        let heads = [
-            Outcome::from(Gaussian::heteroscedastic()),
-            Outcome::from(Gaussian::fixed(0.3)),
-            Outcome::from(Bernoulli::logits()),
-        ];
-        for head in heads {
+        for head in every_head() {
             let k = head.n_outputs();
             let rows = 150;
             let mut members: Vec<Vec<f64>> = (0..4)
