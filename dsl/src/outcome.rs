@@ -316,9 +316,7 @@ fn gaussian_mixture_rows(scale: GaussianScale, members: &[&[f64]], ys: &[f64], o
                 let u = (ys[l] - o[l * k]) / sigma;
                 q_m[l] = -0.5 * u * u;
                 w_m[l] = 1.0 / sigma;
-                if q_m[l] > shift[l] {
-                    shift[l] = q_m[l];
-                }
+                shift[l] = if q_m[l] > shift[l] { q_m[l] } else { shift[l] };
             }
         }
         let mut sum = [0.0; B];
@@ -326,9 +324,12 @@ fn gaussian_mixture_rows(scale: GaussianScale, members: &[&[f64]], ys: &[f64], o
             let (q_m, w_m) = (&q[m * B..m * B + len], &inv_sigma[m * B..m * B + len]);
             for l in 0..len {
                 // A zero-density member adds nothing (and −∞ − −∞ would be NaN).
-                if q_m[l] != f64::NEG_INFINITY {
-                    sum[l] += w_m[l] * exp_vectorisable(q_m[l] - shift[l]);
-                }
+                let term = w_m[l] * exp_vectorisable(q_m[l] - shift[l]);
+                sum[l] += if q_m[l] == f64::NEG_INFINITY {
+                    0.0
+                } else {
+                    term
+                };
             }
         }
         for l in 0..len {

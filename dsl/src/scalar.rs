@@ -129,11 +129,12 @@ pub(crate) fn exp_vectorisable(x: f64) -> f64 {
         p = p.mul_add(r, c);
     }
     let p = p.mul_add(r, 1.0).mul_add(r, 1.0);
-    // NaN rounds to NaN and casts to 0: the scale is then 1 and p is NaN.
-    let k = k as i64;
-    let (k1, k2) = (k >> 1, k - (k >> 1));
-    let pow2 = |e: i64| f64::from_bits(((e + 1023) as u64) << 52);
-    p * pow2(k1) * pow2(k2)
+    // 2^e for an integral e in [−1022, 1023], built in the float domain (no integer conversion,
+    // so it vectorises without AVX-512DQ): the low bits of 2^52 + e + 1023 are e + 1023, which
+    // shifted into the exponent field give 2^e. NaN gives some finite scale; p is NaN anyway.
+    let pow2 = |e: f64| f64::from_bits((e + (1023.0 + 4_503_599_627_370_496.0)).to_bits() << 52);
+    let k1 = (k * 0.5).floor();
+    p * pow2(k1) * pow2(k - k1)
 }
 
 #[cfg(test)]
