@@ -183,7 +183,7 @@ impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
             latents: particles,
         };
         let m = self.model.n_members();
-        // Each member's outputs, then per pair the members' outputs side by side.
+        // Each member's outputs over the grid, then the ensemble mixture at every pair.
         let mut member_outputs = vec![Vec::new(); m];
         for (k, outputs) in member_outputs.iter_mut().enumerate() {
             net.forward_latent_grid(self.model.member_params(k), &grid, outputs);
@@ -304,7 +304,7 @@ mod tests {
                 })
                 .collect();
             let target = EnsembleTarget::new(&model, &data, 0).unwrap();
-            // 21 particles: a full f32 block, a partial one and an f64 remainder.
+            // 21 particles: a full 16-lane block of the fused kernel and a partial one.
             let particles: Vec<f64> = (0..42)
                 .map(|i| ((i * 37) % 17) as f64 * 0.25 - 2.0)
                 .collect();

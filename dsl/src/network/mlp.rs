@@ -268,6 +268,15 @@ impl Mlp {
         let (n_t, n_z) = (ctx.len(), grid.n_latents());
         let n = n_t * n_z;
         debug_assert_eq!(ctx.total_objects(), n_t * k, "Mlp grid object count");
+        assert_eq!(
+            grid.slots.len(),
+            n_t,
+            "LatentGrid: one slot list per context"
+        );
+        assert!(
+            grid.slots.iter().flatten().all(|&slot| slot < k),
+            "LatentGrid: a slot beyond the {k} objects"
+        );
         s.contexts.clear();
         s.contexts.resize(in0 * n_t, T::ZERO);
         transpose_into(n_t, g, &ctx.globals, &mut s.contexts[..g * n_t]);

@@ -222,6 +222,9 @@ impl Batch {
 /// Context `t` is sample `t` of `contexts`; the objects at positions `slots[t]` of that sample
 /// take the varying latent (their latent rows in `contexts` are ignored), the others keep theirs.
 /// Pair `(t, p)` is context `t` with `z_p` (row `p` of `latents`, row-major `n_latents × d`).
+/// Passes over a grid panic if `slots` does not hold one list per context or names a position
+/// beyond a context's objects (a programming error: the engines build grids from validated
+/// data).
 #[derive(Clone, Copy, Debug)]
 pub struct LatentGrid<'a> {
     /// One sample per context.
@@ -255,6 +258,11 @@ impl LatentGrid<'_> {
     pub fn to_batch(&self) -> Batch {
         let d = self.contexts.latent_dim();
         let c = self.contexts;
+        assert_eq!(
+            self.slots.len(),
+            c.len(),
+            "LatentGrid: one slot list per context"
+        );
         let mut batch = Batch::new(c.globals_dim(), c.object_dim(), d);
         let mut latents = Vec::new();
         for (t, slots) in self.slots.iter().enumerate().take(c.len()) {
