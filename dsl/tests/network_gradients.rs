@@ -707,9 +707,7 @@ fn binding_checks_dimensions() {
 #[test]
 fn latent_grid_pass_equals_the_full_batch() {
     let mut r = rng(40);
-    // The f32 ReLU cases with a first width of 8 or 16 and ≤ 2 outputs take the fused tail
-    // (where the CPU has AVX-512): from the first layer's terms for two hidden layers, from the
-    // hidden layer in memory for three.
+    // Two and three hidden layers; output widths on both sides of the few-rows kernel (≤ 4).
     for (case, (act, reinject, hidden, outputs, precision)) in [
         (Activation::Relu, true, vec![7, 19], 2, Precision::F64),
         (Activation::Relu, true, vec![7, 19], 2, Precision::F32),

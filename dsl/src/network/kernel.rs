@@ -2,9 +2,7 @@
 //!
 //! The products go to `matrixmultiply` (runtime AVX2/FMA/AVX-512 dispatch) through two audited
 //! unsafe calls (its `dgemm` and `sgemm`); the elementwise passes are safe Rust that LLVM
-//! vectorises, compiled once per instruction set by [`multiversion`] and picked at run time. The
-//! third and last unsafe call enters the `f32` AVX-512 kernel of the latent-grid pass
-//! ([`grid_tail`]) once the CPU is known to have AVX-512; the kernel itself is safe code.
+//! vectorises, compiled once per instruction set by [`multiversion`] and picked at run time.
 //!
 //! Everything is generic over [`Real`]: `f64` for every pass with gradients, and `f32` for
 //! forward passes of networks that opt into it (see
@@ -34,8 +32,6 @@ pub(crate) trait Real:
     /// `self · a + b` with one rounding (an FMA instruction where the CPU has one; a correctly
     /// rounded software FMA otherwise, so every machine gets the same bits).
     fn mul_add(self, a: Self, b: Self) -> Self;
-    /// [`grid_tail`] in this type, if it has a kernel for the shapes and the CPU.
-    fn fused_grid_tail(tail: &GridTail<'_, Self>, out: &mut [Self]) -> bool;
     /// `C ← A·B + β·C` with β = 1 when `accumulate`, else 0, on matrixmultiply's kernels.
     fn packed_gemm(
         dims: (usize, usize, usize),
@@ -75,7 +71,7 @@ fn check_operands<T>(
 
 /// `Real` for a float type whose packed product is `matrixmultiply::$gemm`.
 macro_rules! impl_real {
-    ($t:ty, $gemm:ident, $tail:path) => {
+    ($t:ty, $gemm:ident) => {
         impl Real for $t {
             const ZERO: $t = 0.0;
             const ONE: $t = 1.0;
@@ -88,11 +84,7 @@ macro_rules! impl_real {
             fn mul_add(self, a: $t, b: $t) -> $t {
                 <$t>::mul_add(self, a, b)
             }
-            fn fused_grid_tail(tail: &GridTail<'_, $t>, out: &mut [$t]) -> bool {
-                $tail(tail, out)
-            }
-            /// Two of the workspace's three unsafe calls (`dgemm` and `sgemm`, written once here;
-            /// the third enters the fused grid tail).
+            /// One of the workspace's two unsafe calls (`dgemm` and `sgemm`, written once here).
             #[allow(unsafe_code)]
             fn packed_gemm(
                 (m, k, n): (usize, usize, usize),
@@ -128,13 +120,8 @@ macro_rules! impl_real {
     };
 }
 
-impl_real!(f64, dgemm, no_fused_tail);
-impl_real!(f32, sgemm, fused_tail::grid_tail_f32);
-
-/// The `f64` passes have no fused tail (they are the exact reference; the GEMM path serves).
-fn no_fused_tail(_: &GridTail<'_, f64>, _: &mut [f64]) -> bool {
-    false
-}
+impl_real!(f64, dgemm);
+impl_real!(f32, sgemm);
 
 /// A matrix operand read through (row, column) strides: element `(i, p)` is `data[i·rs + p·cs]`.
 #[derive(Clone, Copy, Debug)]
@@ -452,42 +439,6 @@ pub(crate) fn add_grid_terms<T: Real>(
     }
 }
 
-/// A layer's context term (`width × n_contexts`), its latent-term blocks (`width × n_latents`
-/// each) and which block each context adds (see [`add_grid_terms`]).
-pub(crate) type GridTerms<'a, T> = (&'a [T], &'a [T], &'a [usize]);
-
-/// Where [`grid_tail`] reads the layer before its hidden layer.
-pub(crate) enum TailInput<'a, T> {
-    /// Its values, `K × pairs`.
-    Hidden(&'a [T]),
-    /// The first layer's terms: its values are ReLU(context + latent term), computed on the fly.
-    FirstLayer(GridTerms<'a, T>),
-}
-
-/// The last hidden layer (ReLU) and the output layer of a latent-grid pass, for [`grid_tail`].
-pub(crate) struct GridTail<'a, T> {
-    /// `(n_contexts, n_latents)`; pair `(t, p)` is column `t·n_latents + p`.
-    pub shape: (usize, usize),
-    /// The previous hidden layer and its width `K`.
-    pub hidden: (TailInput<'a, T>, usize),
-    /// The hidden layer's weights, their row stride and the layer's width; its first `K`
-    /// columns read `hidden`.
-    pub layer: (&'a [T], usize, usize),
-    /// The output layer's weights, their row stride and the number of outputs; its first
-    /// columns read the hidden layer.
-    pub output: (&'a [T], usize, usize),
-    /// Context and latent terms of the hidden and the output layer.
-    pub terms: (GridTerms<'a, T>, GridTerms<'a, T>),
-}
-
-/// Evaluates `tail` into `out` (`outputs × pairs`) in one sweep, so that the hidden layer never
-/// goes to memory. Returns `false`, doing nothing, where there is no kernel for the shapes or
-/// the CPU: the kernel is `f32` on AVX-512, for a previous width of 8 or 16 and one or two
-/// outputs (the throwing network's 16 → 64 → 2 tail); see [`fused_tail`].
-pub(crate) fn grid_tail<T: Real>(tail: &GridTail<'_, T>, out: &mut [T]) -> bool {
-    T::fused_grid_tail(tail, out)
-}
-
 /// The activation in place; the smooth ones evaluate the `f64` function and round (exact for
 /// `f64`). ReLU is one branch-free, vectorised pass.
 pub(crate) fn activate<T: Real>(act: Activation, y: &mut [T]) {
@@ -532,161 +483,6 @@ pub(crate) fn add_row_sums(z: &[f64], n: usize, out: &mut [f64]) {
             s += v;
         }
         *o += s;
-    }
-}
-
-/// The fused latent-grid tail in `f32` on AVX-512 (see [`grid_tail`]).
-///
-/// Per vector of 16 pairs of one context, the previous hidden layer stays in registers while
-/// eight hidden units at a time are accumulated — eight independent multiply–add chains, enough
-/// to keep both FMA ports busy — passed through ReLU and added straight into the outputs. Each hidden unit starts from its
-/// context + latent term and adds its inputs' products in order with fused multiply–adds; each
-/// output likewise adds the hidden units' products in order. Explicit vector types rather than
-/// arrays, because LLVM keeps arrays of accumulators in memory here.
-mod fused_tail {
-    use super::GridTail;
-
-    pub(super) fn grid_tail_f32(tail: &GridTail<'_, f32>, out: &mut [f32]) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            let (k, o) = (tail.hidden.1, tail.output.2);
-            // SAFETY: the CPU has AVX-512F (checked above), the only requirement of these
-            // functions beyond their safe signatures.
-            #[allow(unsafe_code)]
-            unsafe {
-                match (k, o) {
-                    (8, 1) => x86::tail::<8, 1>(tail, out),
-                    (8, 2) => x86::tail::<8, 2>(tail, out),
-                    (16, 1) => x86::tail::<16, 1>(tail, out),
-                    (16, 2) => x86::tail::<16, 2>(tail, out),
-                    _ => return false,
-                }
-            }
-            return true;
-        }
-        false
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    mod x86 {
-        use super::super::TailInput;
-        use super::GridTail;
-        use std::arch::x86_64::*;
-
-        /// Lanes per vector: a segment is one vector of pairs of one context.
-        const LANES: usize = 16;
-        /// Hidden units accumulated at once.
-        const UNITS: usize = 8;
-
-        #[inline(always)]
-        fn load(src: &[f32]) -> __m512 {
-            let block: [f32; LANES] = src[..LANES].try_into().expect("a full vector");
-            bytemuck::cast(block)
-        }
-
-        /// The first `width` values of `src`, zero-padded to a vector.
-        #[inline(always)]
-        fn load_partial(src: &[f32], width: usize) -> __m512 {
-            if width == LANES {
-                load(src)
-            } else {
-                let mut block = [0.0; LANES];
-                block[..width].copy_from_slice(&src[..width]);
-                bytemuck::cast(block)
-            }
-        }
-
-        #[target_feature(enable = "avx512f")]
-        pub(super) fn tail<const K: usize, const O: usize>(
-            tail: &GridTail<'_, f32>,
-            out: &mut [f32],
-        ) {
-            let (n_t, n_z) = tail.shape;
-            let n = n_t * n_z;
-            let input = &tail.hidden.0;
-            let (w, lda, m) = tail.layer;
-            let (w_out, ld_out, _) = tail.output;
-            let ((c_hid, d_hid, of_hid), (c_out, d_out, of_out)) = tail.terms;
-            let zero = _mm512_setzero_ps();
-            // The hidden layer's weights on the previous one, and the output layer's on the
-            // hidden one transposed (unit-major), with zero rows for padding units.
-            let groups = m.div_ceil(UNITS);
-            let mut w_hid = vec![[0.0f32; K]; groups * UNITS];
-            for (r, row) in w_hid.iter_mut().enumerate() {
-                let src = r.min(m - 1) * lda;
-                row.copy_from_slice(&w[src..src + K]);
-            }
-            let mut w_o = vec![[0.0f32; O]; groups * UNITS];
-            for (i, row) in w_o.iter_mut().enumerate().take(m) {
-                for (o, v) in row.iter_mut().enumerate() {
-                    *v = w_out[o * ld_out + i];
-                }
-            }
-            for t in 0..n_t {
-                let (b_hid, b_out) = (of_hid[t], of_out[t]);
-                let mut p0 = 0;
-                while p0 < n_z {
-                    let width = LANES.min(n_z - p0);
-                    let col = t * n_z + p0;
-                    let mut x = [zero; K];
-                    match input {
-                        TailInput::Hidden(h) => {
-                            for (j, x_j) in x.iter_mut().enumerate() {
-                                *x_j = load_partial(&h[j * n + col..], width);
-                            }
-                        }
-                        TailInput::FirstLayer((c_in, d_in, of_in)) => {
-                            let b_in = of_in[t];
-                            for (j, x_j) in x.iter_mut().enumerate() {
-                                let at = (b_in * K + j) * n_z + p0;
-                                let c = _mm512_set1_ps(c_in[j * n_t + t]);
-                                let pre = _mm512_add_ps(c, load_partial(&d_in[at..], width));
-                                *x_j = _mm512_max_ps(pre, zero);
-                            }
-                        }
-                    }
-                    let mut y = [zero; O];
-                    for (o, y_o) in y.iter_mut().enumerate() {
-                        let at = (b_out * O + o) * n_z + p0;
-                        let c = _mm512_set1_ps(c_out[o * n_t + t]);
-                        *y_o = _mm512_add_ps(c, load_partial(&d_out[at..], width));
-                    }
-                    for g in 0..groups {
-                        let mut acc = [zero; UNITS];
-                        for (u, acc_u) in acc.iter_mut().enumerate() {
-                            let r = (g * UNITS + u).min(m - 1);
-                            let at = (b_hid * m + r) * n_z + p0;
-                            let c = _mm512_set1_ps(c_hid[r * n_t + t]);
-                            *acc_u = _mm512_add_ps(c, load_partial(&d_hid[at..], width));
-                        }
-                        let w_g: &[[f32; K]; UNITS] = w_hid[g * UNITS..(g + 1) * UNITS]
-                            .try_into()
-                            .expect("a group of rows");
-                        for j in 0..K {
-                            for u in 0..UNITS {
-                                let w_uj = _mm512_set1_ps(w_g[u][j]);
-                                acc[u] = _mm512_fmadd_ps(w_uj, x[j], acc[u]);
-                            }
-                        }
-                        let wo_g: &[[f32; O]; UNITS] = w_o[g * UNITS..(g + 1) * UNITS]
-                            .try_into()
-                            .expect("a group of rows");
-                        for u in 0..UNITS {
-                            let relu = _mm512_max_ps(acc[u], zero);
-                            for o in 0..O {
-                                let weight = _mm512_set1_ps(wo_g[u][o]);
-                                y[o] = _mm512_fmadd_ps(weight, relu, y[o]);
-                            }
-                        }
-                    }
-                    for (o, y_o) in y.iter().enumerate() {
-                        let block: [f32; LANES] = bytemuck::cast(*y_o);
-                        out[o * n + col..o * n + col + width].copy_from_slice(&block[..width]);
-                    }
-                    p0 += LANES;
-                }
-            }
-        }
     }
 }
 

@@ -403,42 +403,6 @@ impl Mlp {
                     &no_latent[..]
                 }
             };
-            let terms_of = |l: usize| -> kernel::GridTerms<'_, T> {
-                (&s.terms[l].context, &s.terms[l].latent, latent_of_layer(l))
-            };
-            // The last hidden layer and the output layer in one sweep, when their shapes allow —
-            // reading the previous hidden layer, or, for a network of two hidden layers, the
-            // first layer's terms (so that no layer goes to memory at all).
-            let relu = super::Activation::Relu;
-            let tail_input =
-                if l == 0 && n_layers == 3 && layer.act == relu && layers[1].act == relu {
-                    Some((l + 1, kernel::TailInput::FirstLayer(terms_of(l))))
-                } else if l > 0 && l + 2 == n_layers && layer.act == relu {
-                    Some((l, kernel::TailInput::Hidden(&s.hidden[..])))
-                } else {
-                    None
-                };
-            if let Some((h, input)) = tail_input {
-                let (hid, out_layer) = (&layers[h], &layers[h + 1]);
-                let ph = &params[hid.offset..hid.offset + hid.dense.n_params()];
-                let q = &params[out_layer.offset..out_layer.offset + out_layer.dense.n_params()];
-                let o = out_layer.dense.outputs;
-                let previous_width = if h == l { hidden_width } else { m };
-                let tail = kernel::GridTail {
-                    shape: (n_t, n_z),
-                    hidden: (input, previous_width),
-                    layer: (hid.dense.weights(ph), hid.dense.inputs, hid.dense.outputs),
-                    output: (out_layer.dense.weights(q), out_layer.dense.inputs, o),
-                    terms: (terms_of(h), terms_of(h + 1)),
-                };
-                if s.next.len() < o * n {
-                    s.next.resize(o * n, T::ZERO);
-                }
-                if kernel::grid_tail(&tail, &mut s.next) {
-                    std::mem::swap(&mut s.hidden, &mut s.next);
-                    return;
-                }
-            }
             // Every entry is written below (by the product, or zeroed for the first layer).
             if s.next.len() < m * n {
                 s.next.resize(m * n, T::ZERO);
