@@ -507,6 +507,18 @@ mod tests {
         (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
     }
 
+    /// A random `m × k` A (row stride `lda`), a random `k × n` B, and their naive product.
+    fn random_product(
+        rng: &mut rand::rngs::ChaCha8Rng,
+        (m, n, k): (usize, usize, usize),
+        lda: usize,
+    ) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let a = rand_vec(rng, m * lda);
+        let b = rand_vec(rng, k * n);
+        let want = naive(m, n, k, &a, lda, &b);
+        (a, b, want)
+    }
+
     #[test]
     fn gemm_matches_naive_on_ragged_shapes() {
         let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(1);
@@ -521,9 +533,7 @@ mod tests {
             (2, 6, 3),
         ] {
             let lda = k + 2;
-            let a = rand_vec(&mut rng, m * lda);
-            let b = rand_vec(&mut rng, k * n);
-            let want = naive(m, n, k, &a, lda, &b);
+            let (a, b, want) = random_product(&mut rng, (m, n, k), lda);
             let mut c = rand_vec(&mut rng, m * n);
             let c0 = c.clone();
             gemm(m, n, k, &a, lda, &b, &mut c, true);
@@ -549,9 +559,7 @@ mod tests {
             (4, 129, 17),
         ] {
             let lda = k + 3;
-            let a = rand_vec(&mut rng, m * lda);
-            let b = rand_vec(&mut rng, k * n);
-            let want = naive(m, n, k, &a, lda, &b);
+            let (a, b, want) = random_product(&mut rng, (m, n, k), lda);
             let mut c = vec![f64::NAN; m * n];
             gemm_few_rows(m, n, k, &a, lda, &b, &mut c);
             for i in 0..m * n {

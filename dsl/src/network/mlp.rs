@@ -183,10 +183,8 @@ struct GridTerms<T> {
     /// The context term (bias included), `width × n_contexts`.
     context: Vec<T>,
     /// The latent term per object slot, then per context with several varying slots their
-    /// sum; each block `width × n_latents`.
+    /// sum, then a zero block; each block `width × n_latents`.
     latent: Vec<T>,
-    /// Whether the layer reads latents at all.
-    reads_latents: bool,
 }
 
 /// Buffers of the latent-grid pass ([`Mlp::grid_pass`]).
@@ -196,8 +194,9 @@ struct GridScratch<T> {
     contexts: Vec<T>,
     /// The varying latents, feature-major `d × n_latents`.
     latents: Vec<T>,
-    /// Per layer, the parts of the pre-activation that depend on the context or the latent only.
-    terms: Vec<GridTerms<T>>,
+    /// The current layer's parts of the pre-activation that depend on the context or the latent
+    /// only.
+    terms: GridTerms<T>,
     /// Hidden layers, ping-pong, `width × pairs` (column `t·n_latents + p`).
     hidden: Vec<T>,
     next: Vec<T>,
@@ -288,7 +287,7 @@ impl Mlp {
         );
         transpose_into(n_t, kl, &ctx.latents, &mut s.contexts[(g + kf) * n_t..]);
         let mut used = vec![false; k];
-        for (t, slots) in grid.slots.iter().enumerate().take(n_t) {
+        for (t, slots) in grid.slots.iter().enumerate() {
             for &slot in slots {
                 used[slot] = true;
                 for j in 0..d {
@@ -306,7 +305,6 @@ impl Mlp {
         let mut latent_of: Vec<usize> = grid
             .slots
             .iter()
-            .take(n_t)
             .map(|slots| match slots.as_slice() {
                 [] => usize::MAX,
                 [slot] => *slot,
@@ -321,11 +319,7 @@ impl Mlp {
             .iter_mut()
             .filter(|b| **b == usize::MAX)
             .for_each(|b| *b = zero_block);
-        let no_latent = vec![zero_block; n_t];
-        let layers = self.layers();
-        let n_layers = layers.len();
-        s.terms.resize_with(n_layers, Default::default);
-        for (l, layer) in layers.iter().enumerate() {
+        for (l, layer) in self.layers().iter().enumerate() {
             let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
             let p = &params[layer.offset..layer.offset + layer.dense.n_params()];
             let (w, bias) = (layer.dense.weights(p), layer.dense.bias(p));
@@ -333,7 +327,7 @@ impl Mlp {
             // rows after the hidden ones.
             let latent_col = if l == 0 { g + kf } else { inputs - extra };
             let reads_latents = d > 0 && if l == 0 { kl > 0 } else { extra > 0 };
-            let terms = &mut s.terms[l];
+            let terms = &mut s.terms;
             terms.context.clear();
             terms.context.resize(m * n_t, T::ZERO);
             if l == 0 {
@@ -363,10 +357,10 @@ impl Mlp {
             for (row, &b) in terms.context.chunks_exact_mut(n_t).zip(bias) {
                 row.iter_mut().for_each(|v| *v += b);
             }
+            // Blocks left zero (every one, for a layer that reads no latents) add nothing.
             let block = m * n_z;
             terms.latent.clear();
             terms.latent.resize((zero_block + 1) * block, T::ZERO);
-            terms.reads_latents = reads_latents;
             if reads_latents {
                 for slot in (0..k).filter(|&slot| used[slot]) {
                     kernel::gemm(
@@ -390,20 +384,10 @@ impl Mlp {
                     }
                 }
             }
-        }
-        for (l, layer) in layers.iter().enumerate() {
-            let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
-            let p = &params[layer.offset..layer.offset + layer.dense.n_params()];
-            let w = layer.dense.weights(p);
-            let hidden_width = inputs - if l == 0 { 0 } else { extra };
-            let latent_of_layer = |l: usize| {
-                if s.terms[l].reads_latents {
-                    &latent_of[..]
-                } else {
-                    &no_latent[..]
-                }
-            };
-            // Every entry is written below (by the product, or zeroed for the first layer).
+            // Every entry is written below (by the product with the previous hidden layer, which
+            // later layers read through their first `inputs − extra` columns, or zeroed for the
+            // first layer).
+            let hidden_width = inputs - extra;
             if s.next.len() < m * n {
                 s.next.resize(m * n, T::ZERO);
             }
@@ -418,9 +402,9 @@ impl Mlp {
             kernel::add_grid_terms(
                 (m, n_t, n_z),
                 &mut s.next,
-                &s.terms[l].context,
-                &s.terms[l].latent,
-                latent_of_layer(l),
+                &terms.context,
+                &terms.latent,
+                &latent_of,
                 relu,
             );
             if !relu {
