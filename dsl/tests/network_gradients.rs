@@ -354,18 +354,20 @@ fn throwing_mlp_batched_forward_equals_generic_forward() {
     assert_batched_forward(&net, &p, &b, 1e-12);
 }
 
+const EVERY_ACTIVATION: [Activation; 5] = [
+    Activation::Relu,
+    Activation::Tanh,
+    Activation::Softplus,
+    Activation::Sigmoid,
+    Activation::Identity,
+];
+
 /// An `f32` forward pass agrees with the `f64` one to `f32` rounding, for every activation and
 /// for a batch wider than any kernel tile; the adjoint is unaffected by the setting.
 #[test]
 fn f32_forward_passes_agree_with_f64_to_single_precision() {
     let mut r = rng(16);
-    for act in [
-        Activation::Relu,
-        Activation::Tanh,
-        Activation::Softplus,
-        Activation::Sigmoid,
-        Activation::Identity,
-    ] {
+    for act in EVERY_ACTIVATION {
         let net = throwing_net(act);
         let p = params_for(&net, &mut r);
         let b = batch_for(&throwing_dims(), 333, &[1], &mut r);
@@ -392,6 +394,40 @@ fn f32_forward_passes_agree_with_f64_to_single_precision() {
             got.params, want.params,
             "{act:?}: the adjoint runs in f64 either way"
         );
+    }
+}
+
+/// With `gradient_precision(F32)` the adjoint runs in `f32` and agrees with the exact `f64`
+/// one to single precision, for every activation; parameter gradients still accumulate.
+#[test]
+fn f32_gradient_passes_agree_with_f64_to_single_precision() {
+    let mut r = rng(18);
+    for act in EVERY_ACTIVATION {
+        let net = throwing_net(act);
+        let p = params_for(&net, &mut r);
+        let b = batch_for(&throwing_dims(), 333, &[1], &mut r);
+        let single = net.clone().gradient_precision(Precision::F32);
+        assert_eq!(single.precision_of_gradients(), Precision::F32);
+        let cot = uniform(&mut r, 2 * b.len(), 1.0);
+        let want = adjoint(&net, &p, &b, &cot);
+        let got = adjoint(&single, &p, &b, &cot);
+        // The single-precision path really ran: some gradient carries its rounding.
+        assert!(
+            got.params.iter().zip(&want.params).any(|(g, w)| g != w),
+            "{act:?}"
+        );
+        // Every value rounds at 6e-8 relative; sums of ≤ 333 terms through three layers stay
+        // within 1e-4 of the gradient's scale (the floor of `assert_close`).
+        assert_grads_close(&format!("{act:?} f32"), &got, &want, 1e-4);
+        // The forward-only passes keep their own precision.
+        let (mut y64, mut y32) = (Vec::new(), Vec::new());
+        net.forward_batch(&p, &b, &mut y64);
+        single.forward_batch(&p, &b, &mut y32);
+        assert_eq!(y32, y64, "{act:?}: forward passes stay f64");
+        let mut twice = got.clone();
+        single.vjp_batch(&p, &b, |_, d| d.copy_from_slice(&cot), &mut twice);
+        let doubled: Vec<f64> = got.params.iter().map(|v| 2.0 * v).collect();
+        assert_close("accumulated f32 params", &twice.params, &doubled, 1e-14);
     }
 }
 

@@ -27,6 +27,7 @@ use rand::RngExt;
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::sync::Mutex;
 
 /// How θ and q(Z) are updated within a step.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -272,14 +273,24 @@ impl Telemetry for TrainRecord {
     }
 }
 
-/// One member's pass over its minibatch.
-struct MemberPass {
+/// One member's minibatch, noise and pass results, kept between steps so that a step
+/// allocates nothing.
+#[derive(Debug, Default)]
+struct MemberWork {
+    /// The minibatch's data indices and the latent noise ε, drawn from the member's stream.
+    batch_idx: Vec<usize>,
+    eps: Vec<f64>,
+    /// The network inputs (z = μ + σ ⊙ ε) and the adjoint's results.
+    batch: Batch,
+    grads: BatchGrads,
+    z: Vec<f64>,
     loss: f64,
-    theta_grad: Vec<f64>,
     /// ∂(member's expected NLL)/∂μ, objects × L.
     d_mean: Vec<f64>,
     /// ∂/∂log σ, objects × L.
     d_log_std: Vec<f64>,
+    /// The first non-finite entry of the θ gradient, if any.
+    bad_theta: Option<(usize, f64)>,
 }
 
 /// The training-phase engine over a model, its data and its objects.
@@ -291,6 +302,8 @@ pub struct TrainEngine<'a, N, L> {
     n_objects: usize,
     trainable: Vec<bool>,
     config: TrainConfig,
+    /// One workspace per member (locked only by the thread running that member).
+    work: Vec<Mutex<MemberWork>>,
 }
 
 impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
@@ -356,6 +369,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
             n_objects,
             trainable,
             config,
+            work: (0..model.n_members()).map(|_| Mutex::default()).collect(),
         })
     }
 
@@ -455,50 +469,64 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         model
     }
 
-    /// Runs one member's pass: forward + adjoint on its minibatch with the given noise.
-    fn member_pass(
-        &self,
-        params: &[f64],
-        batch_idx: &[usize],
-        eps: &[f64],
-        state: &TrainState,
-    ) -> MemberPass {
+    /// Runs one member's pass, forward + adjoint, on the minibatch and noise in `w`, with
+    /// q's means and standard deviations `q_std`.
+    fn member_pass(&self, params: &[f64], q_mean: &[f64], q_std: &[f64], w: &mut MemberWork) {
         let d = self.model.latent_dim();
         let s_count = self.config.latent_samples;
         let net = self.model.net();
         let outcome = self.model.outcome();
         let n_out = net.io().outputs;
-        let mut batch = Batch::for_dims(&net.io());
-        // σ of every object, once: the same values the per-sample exponentials would give.
-        let q_std: Vec<f64> = state.q_log_std.iter().map(|s| s.exp()).collect();
-        let mut z = Vec::new();
+        let MemberWork {
+            batch_idx,
+            eps,
+            batch,
+            grads,
+            z,
+            loss,
+            d_mean,
+            d_log_std,
+            bad_theta,
+        } = w;
+        if batch.offsets.is_empty() {
+            // First use: a defaulted batch has no sizes yet.
+            *batch = Batch::for_dims(&net.io());
+        }
+        batch.clear();
         let mut eps_at = 0;
-        for &t in batch_idx {
+        for &t in batch_idx.iter() {
             let objs = self.data.objects_of(t);
             for _ in 0..s_count {
                 z.clear();
                 for &k in objs {
                     for j in 0..d {
                         let i = k * d + j;
-                        z.push(state.q_mean[i] + q_std[i] * eps[eps_at]);
+                        z.push(q_mean[i] + q_std[i] * eps[eps_at]);
                         eps_at += 1;
                     }
                 }
                 batch.push_objects(
                     self.data.globals_of(t),
                     self.data.features_of(t),
-                    &z,
+                    z,
                     objs.len(),
                 );
             }
         }
         let scale = self.data.len() as f64 / batch_idx.len() as f64 / s_count as f64;
-        let mut grads = BatchGrads::zeros(params.len(), &batch);
-        let mut loss = 0.0;
-        let mut g = vec![0.0; n_out];
+        grads.reset(params.len(), batch);
+        *loss = 0.0;
+        let mut g = [0.0; 8];
+        let mut g_heap = Vec::new();
+        let g = if n_out <= g.len() {
+            &mut g[..n_out]
+        } else {
+            g_heap.resize(n_out, 0.0);
+            &mut g_heap[..]
+        };
         net.vjp_batch(
             params,
-            &batch,
+            batch,
             |out, d_out| {
                 for (r, (o, dd)) in out
                     .chunks_exact(n_out)
@@ -506,20 +534,22 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
                     .enumerate()
                 {
                     let t = batch_idx[r / s_count];
-                    let lp = outcome.log_likelihood_and_grad(o, self.data.outcomes[t], &mut g);
-                    loss -= scale * lp;
-                    for (x, gi) in dd.iter_mut().zip(&g) {
+                    let lp = outcome.log_likelihood_and_grad(o, self.data.outcomes[t], g);
+                    *loss -= scale * lp;
+                    for (x, gi) in dd.iter_mut().zip(g.iter()) {
                         *x = -scale * gi;
                     }
                 }
             },
-            &mut grads,
+            grads,
         );
-        let mut d_mean = vec![0.0; state.q_mean.len()];
-        let mut d_log_std = vec![0.0; state.q_mean.len()];
+        d_mean.clear();
+        d_mean.resize(q_mean.len(), 0.0);
+        d_log_std.clear();
+        d_log_std.resize(q_mean.len(), 0.0);
         let mut row_obj = 0; // object-row index into grads.latents
         let mut eps_at = 0;
-        for &t in batch_idx {
+        for &t in batch_idx.iter() {
             let objs = self.data.objects_of(t);
             for _ in 0..s_count {
                 for &k in objs {
@@ -534,12 +564,24 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
                 }
             }
         }
-        MemberPass {
-            loss,
-            theta_grad: grads.params,
-            d_mean,
-            d_log_std,
-        }
+        *bad_theta = if self.config.train_theta {
+            first_non_finite(&grads.params)
+        } else {
+            None
+        };
+    }
+
+    /// Draws member `m`'s next minibatch and noise into `w` and runs its pass.
+    fn draw_and_pass(
+        &self,
+        loader: &mut Loader,
+        params: &[f64],
+        q_mean: &[f64],
+        q_std: &[f64],
+        w: &mut MemberWork,
+    ) {
+        self.draw_noise(loader, &mut w.batch_idx, &mut w.eps);
+        self.member_pass(params, q_mean, q_std, w);
     }
 
     /// KL(q ‖ p) of trainable objects and its gradient w.r.t. (μ, log σ), by forward mode.
@@ -579,7 +621,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         kl
     }
 
-    fn draw_noise(&self, loader: &mut Loader, batch_idx: &mut Vec<usize>) -> Vec<f64> {
+    fn draw_noise(&self, loader: &mut Loader, batch_idx: &mut Vec<usize>, eps: &mut Vec<f64>) {
         loader.next_batch(self.config.batch_size.min(self.data.len()), batch_idx);
         let d = self.model.latent_dim();
         let n: usize = batch_idx
@@ -587,9 +629,8 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
             .map(|&t| self.data.objects_of(t).len() * d)
             .sum::<usize>()
             * self.config.latent_samples;
-        (0..n)
-            .map(|_| StandardNormal.sample(&mut loader.rng))
-            .collect()
+        eps.clear();
+        eps.extend((0..n).map(|_| -> f64 { StandardNormal.sample(&mut loader.rng) }));
     }
 
     /// Negative mean log predictive density of the validation data (mixture over members ×
@@ -653,63 +694,67 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
 
     fn step(&self, state: &mut TrainState) -> Result<TrainRecord, StepError> {
         let m_count = state.members.len();
+        let lock = |m: usize| self.work[m].lock().expect("a member pass panicked");
+        // σ of every object, once: the same values the per-sample exponentials would give.
+        let q_std: Vec<f64> = state.q_log_std.iter().map(|s| s.exp()).collect();
         // Every member draws its batch and noise from its own stream (advanced even if the
         // step is rejected, so a retry sees fresh randomness).
-        let draws: Vec<(Vec<usize>, Vec<f64>)> = state
-            .loaders
-            .par_iter_mut()
-            .map(|loader| {
-                let mut idx = Vec::new();
-                let eps = self.draw_noise(loader, &mut idx);
-                (idx, eps)
-            })
-            .collect();
-        let snapshot: &TrainState = state;
-        let passes: Vec<MemberPass> = (0..m_count)
-            .into_par_iter()
-            .map(|m| self.member_pass(&snapshot.members[m], &draws[m].0, &draws[m].1, snapshot))
-            .collect();
-        for (m, p) in passes.iter().enumerate() {
-            if !p.loss.is_finite() {
-                return Err(StepError::non_finite(format!("member {m} loss"), p.loss));
+        {
+            let TrainState {
+                members,
+                q_mean,
+                loaders,
+                ..
+            } = &mut *state;
+            loaders.par_iter_mut().enumerate().for_each(|(m, loader)| {
+                self.draw_and_pass(loader, &members[m], q_mean, &q_std, &mut lock(m));
+            });
+        }
+        for m in 0..m_count {
+            let w = lock(m);
+            if !w.loss.is_finite() {
+                return Err(StepError::non_finite(format!("member {m} loss"), w.loss));
             }
-            if self.config.train_theta
-                && let Some((i, v)) = first_non_finite(&p.theta_grad)
-            {
+            if let Some((i, v)) = w.bad_theta {
                 return Err(StepError::non_finite(
                     format!("member {m} gradient[{i}]"),
                     v,
                 ));
             }
         }
-        let loss_theta = passes.iter().map(|p| p.loss).sum::<f64>() / m_count as f64;
-        let latent_passes = match self.config.schedule {
+        let loss_theta = (0..m_count).map(|m| lock(m).loss).sum::<f64>() / m_count as f64;
+        // Block-coordinate: θ is stepped (on copies, committed only if the step is accepted)
+        // and the latent gradient recomputed with the new θ on the same minibatches.
+        let updated_theta = match self.config.schedule {
             Schedule::BlockCoordinate if self.config.train_theta => {
-                let mut updated = state.members.clone();
-                for (m, p) in passes.iter().enumerate() {
-                    let mut opt = state.theta_opt[m].clone();
-                    self.config
-                        .theta_optimizer
-                        .step(&mut opt, &mut updated[m], &p.theta_grad);
-                }
-                let snapshot: &TrainState = state;
-                let second: Vec<MemberPass> = (0..m_count)
-                    .into_par_iter()
-                    .map(|m| self.member_pass(&updated[m], &draws[m].0, &draws[m].1, snapshot))
-                    .collect();
-                Some(second)
+                let mut members = state.members.clone();
+                let mut opts = state.theta_opt.clone();
+                members
+                    .par_iter_mut()
+                    .zip(opts.par_iter_mut())
+                    .enumerate()
+                    .for_each(|(m, (params, opt))| {
+                        let mut w = lock(m);
+                        self.config
+                            .theta_optimizer
+                            .step(opt, params, &w.grads.params);
+                        self.member_pass(params, &state.q_mean, &q_std, &mut w);
+                    });
+                Some((members, opts))
             }
             _ => None,
         };
-        let lp = latent_passes.as_ref().unwrap_or(&passes);
         let n_q = state.q_mean.len();
         let mut grad = vec![0.0; 2 * n_q];
         let (gm, gs) = grad.split_at_mut(n_q);
-        for p in lp {
+        let mut loss_z = 0.0;
+        for m in 0..m_count {
+            let w = lock(m);
             for i in 0..n_q {
-                gm[i] += p.d_mean[i] / m_count as f64;
-                gs[i] += p.d_log_std[i] / m_count as f64;
+                gm[i] += w.d_mean[i] / m_count as f64;
+                gs[i] += w.d_log_std[i] / m_count as f64;
             }
+            loss_z += w.loss / m_count as f64;
         }
         let kl = self.kl_and_grad(state, gm, gs);
         let d = self.model.latent_dim().max(1);
@@ -726,17 +771,23 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
                 v,
             ));
         }
-        let loss_z = lp.iter().map(|p| p.loss).sum::<f64>() / m_count as f64 + kl;
+        let loss_z = loss_z + kl;
         // All checks passed: apply.
-        if self.config.train_theta {
+        if let Some((members, opts)) = updated_theta {
+            state.members = members;
+            state.theta_opt = opts;
+        } else if self.config.train_theta {
             // Members are independent: updating them in parallel changes no result.
             state
                 .theta_opt
                 .par_iter_mut()
                 .zip(state.members.par_iter_mut())
-                .zip(passes.par_iter())
-                .for_each(|((opt, params), p)| {
-                    self.config.theta_optimizer.step(opt, params, &p.theta_grad);
+                .enumerate()
+                .for_each(|(m, (opt, params))| {
+                    let w = lock(m);
+                    self.config
+                        .theta_optimizer
+                        .step(opt, params, &w.grads.params);
                 });
         }
         if n_q > 0 {

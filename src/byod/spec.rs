@@ -19,7 +19,7 @@
 //! | `features.transition` (names) | `Features::with_globals` | none |
 //! | `features.object` (names) | `Features::per_object` | none |
 //! | `features.objects.{exactly \| min, max}` | `Features::objects(ObjectCount)` | exactly 1 |
-//! | `network.kind = "mlp"`: `hidden`, `activation`, `reinject_latents`, `forward_precision` | `Mlp::new(hidden)…` | relu, false, f64 |
+//! | `network.kind = "mlp"`: `hidden`, `activation`, `reinject_latents`, `forward_precision`, `gradient_precision` | `Mlp::new(hidden)…` | relu, false, f64, f64 |
 //! | `network.kind = "graph"`: `width`, `rounds`, `relation`, `message_layers` or `message_widths`, `update_widths`, `readout_widths`, `activation` | `GraphNet::new(width)…` | 1 round, above_to_below, 3 message layers, relu |
 //! | `ensemble` | `Ensemble::of(ensemble, net)` | required |
 //! | `outcome.likelihood = "gaussian"`: `scale` = `"heteroscedastic"` (`min_scale`) or `"fixed"` (`sigma`) | `Gaussian::heteroscedastic().min_scale(…)` / `Gaussian::fixed(…)` | heteroscedastic, 0.1 |
@@ -186,10 +186,13 @@ pub struct NetworkSpec {
     /// MLP: concatenate the latents to the input of every layer.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reinject_latents: Option<bool>,
-    /// MLP: precision of forward-only passes, `f64` (default) or `f32` (about twice as fast;
-    /// gradients stay `f64`).
+    /// MLP: precision of forward-only passes, `f64` (default) or `f32` (about twice as fast).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub forward_precision: Option<Precision>,
+    /// MLP: precision of passes with gradients (training, VI, MALA), `f64` (default, exact
+    /// adjoint) or `f32` (about twice as fast; gradients are accumulated in `f64`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gradient_precision: Option<Precision>,
     /// Graph: the width of every layer. Required for a graph network.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub width: Option<usize>,
@@ -333,7 +336,8 @@ impl Spec {
                 check_widths(origin, "network.hidden", hidden)?;
                 let mut mlp = Mlp::new(hidden.iter().copied())
                     .activation(activation)
-                    .forward_precision(n.forward_precision.unwrap_or_default());
+                    .forward_precision(n.forward_precision.unwrap_or_default())
+                    .gradient_precision(n.gradient_precision.unwrap_or_default());
                 if n.reinject_latents.unwrap_or(false) {
                     mlp = mlp.reinject_latents();
                 }
@@ -343,6 +347,7 @@ impl Spec {
                 not_for("hidden", n.hidden.is_some())?;
                 not_for("reinject_latents", n.reinject_latents.is_some())?;
                 not_for("forward_precision", n.forward_precision.is_some())?;
+                not_for("gradient_precision", n.gradient_precision.is_some())?;
                 let width = n.width.ok_or_else(|| {
                     ByodError::field(
                         origin,
@@ -761,18 +766,25 @@ mod tests {
         // The round trip through JSON is the identity.
         let again = parse(&spec.to_json_pretty()).unwrap();
         assert_eq!(again, spec);
-        let precision = |net: &Architecture| match net {
-            Architecture::Mlp(mlp) => mlp.precision(),
+        let precisions = |net: &Architecture| match net {
+            Architecture::Mlp(mlp) => (mlp.precision(), mlp.precision_of_gradients()),
             other => panic!("not an MLP: {other:?}"),
         };
-        assert_eq!(precision(model.net()), Precision::F64);
+        assert_eq!(precisions(model.net()), (Precision::F64, Precision::F64));
         let single = parse(&THROWING.replace(
             "\"reinject_latents\": true",
             "\"reinject_latents\": true, \"forward_precision\": \"f32\"",
         ))
         .unwrap();
         let model = single.build(Path::new("spec.json")).unwrap();
-        assert_eq!(precision(model.net()), Precision::F32);
+        assert_eq!(precisions(model.net()), (Precision::F32, Precision::F64));
+        let both = parse(&THROWING.replace(
+            "\"reinject_latents\": true",
+            "\"reinject_latents\": true, \"gradient_precision\": \"f32\"",
+        ))
+        .unwrap();
+        let model = both.build(Path::new("spec.json")).unwrap();
+        assert_eq!(precisions(model.net()), (Precision::F64, Precision::F32));
     }
 
     #[test]

@@ -12,9 +12,9 @@ pub const ACTION_FEATURES: [&str; 2] = ["angle", "spin"];
 /// The paper's throwing model: `members` MLPs 16 → 64 (ReLU) with the 2-d latent re-injected
 /// before every layer, Gaussian outcome σ = 0.1 + e^s. The paper uses 10 members.
 ///
-/// Forward-only passes (SMC likelihoods, predictions, acquisition) run in `f32`
-/// ([`Precision::F32`]): twice the multiply–add rate, with errors ~1e-7 relative, far below the
-/// model's noise of ≥ 0.1 normalised units; training and every gradient stay `f64`.
+/// Every batched pass runs in `f32` ([`Precision::F32`]), as the JAX reference does: twice
+/// the multiply–add rate, with errors ~1e-7 relative, far below the model's noise of ≥ 0.1
+/// normalised units. Parameters, optimiser state and accumulated gradients stay `f64`.
 pub fn throwing_model(members: usize, seed: u64) -> Result<Model<Mlp, Gaussian>, BuildError> {
     model_with_latents(2, members, seed)
 }
@@ -29,7 +29,10 @@ fn model_with_latents(
     members: usize,
     seed: u64,
 ) -> Result<Model<Mlp, Gaussian>, BuildError> {
-    let net = Mlp::new([16, 64]).relu().forward_precision(Precision::F32);
+    let net = Mlp::new([16, 64])
+        .relu()
+        .forward_precision(Precision::F32)
+        .gradient_precision(Precision::F32);
     Model::builder()
         .objects(Latents::per_object(latent))
         .observed(Features::new(&ACTION_FEATURES))

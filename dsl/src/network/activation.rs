@@ -52,6 +52,12 @@ fn sigmoid<D: Scalar>(x: D) -> D {
 }
 
 impl Activation {
+    /// Whether the activation's derivative needs its own pass (anything but identity and ReLU,
+    /// whose adjoint reads the layer's output).
+    pub(crate) fn is_smooth(self) -> bool {
+        !matches!(self, Activation::Identity | Activation::Relu)
+    }
+
     /// The activation at `x`, over any scalar (branches on the real part only).
     #[inline]
     pub fn apply<D: Scalar>(self, x: D) -> D {

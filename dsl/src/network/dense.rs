@@ -6,6 +6,7 @@
 //! one matrix product whose long, contiguous dimension is the batch.
 
 use super::activation::Activation;
+use super::blocked::{self, Epilogue};
 use super::kernel::{self, Real};
 use crate::scalar::Scalar;
 use rand::{Rng, RngExt};
@@ -98,15 +99,16 @@ impl Dense {
     /// (`outputs × n`): adds `dz·xᵀ` to the weight gradient and the row sums of `dz` to the bias
     /// gradient in `dparams` (this layer's slice), and, if `dx` is given, writes (or adds, when
     /// `accumulate_dx`) `Wᵀ·dz` into it (`inputs × n`).
-    pub fn backward_batch(
+    pub(crate) fn backward_batch<T: Real>(
         &self,
-        params: &[f64],
+        params: &[T],
         n: usize,
-        x: &[f64],
-        dz: &[f64],
-        dparams: &mut [f64],
-        dx: Option<&mut [f64]>,
+        x: &[T],
+        dz: &[T],
+        dparams: &mut [T],
+        dx: Option<&mut [T]>,
         accumulate_dx: bool,
+        dx_epilogue: Epilogue<'_, T>,
     ) {
         let (din, dout) = (self.inputs, self.outputs);
         let (dw, db) = dparams[..self.n_params()].split_at_mut(dout * din);
@@ -114,7 +116,7 @@ impl Dense {
         kernel::add_row_sums(&dz[..dout * n], n, db);
         if let Some(dx) = dx {
             let wt = kernel::Strided::transposed(self.weights(params), din);
-            kernel::gemm_strided(din, n, dout, wt, dz, dx, accumulate_dx);
+            blocked::gemm(din, n, dout, wt, dz, dx, accumulate_dx, dx_epilogue);
         }
     }
 }
@@ -198,7 +200,9 @@ impl Stack<'_> {
             y.resize((out_w + extra_here) * n, T::ZERO);
             let (y_main, y_extra) = y.split_at_mut(out_w * n);
             let d = &mut tape.ds[l];
-            let keep = for_adjoint && layer.act != Activation::Identity;
+            // The adjoint of ReLU needs only the layer's output, so only smooth activations
+            // keep their derivatives.
+            let keep = for_adjoint && layer.act.is_smooth();
             d.resize(if keep { out_w * n } else { 0 }, T::ZERO);
             let lp = layer.params(params);
             kernel::affine_act(
@@ -220,15 +224,15 @@ impl Stack<'_> {
     /// (`outputs × n`): adds parameter gradients into `dparams` (the whole flat vector),
     /// writes (or adds, when `accumulate_dx`) the input cotangent into `dx` if given, and adds
     /// the cotangent of the `extra` rows into `dextra`.
-    pub fn backward(
+    pub fn backward<T: Real>(
         &self,
-        params: &[f64],
-        tape: &mut Tape,
-        dout: &[f64],
-        dparams: &mut [f64],
-        dx: Option<&mut [f64]>,
+        params: &[T],
+        tape: &mut Tape<T>,
+        dout: &[T],
+        dparams: &mut [T],
+        dx: Option<&mut [T]>,
         accumulate_dx: bool,
-        dextra: &mut [f64],
+        dextra: &mut [T],
     ) {
         let n = tape.n;
         let Tape { xs, ds, g, gx, .. } = tape;
@@ -236,7 +240,7 @@ impl Stack<'_> {
             if let Some(dx) = dx {
                 let dx = &mut dx[..dout.len()];
                 if accumulate_dx {
-                    dx.iter_mut().zip(dout).for_each(|(a, b)| *a += b);
+                    dx.iter_mut().zip(dout).for_each(|(a, &b)| *a += b);
                 } else {
                     dx.copy_from_slice(dout);
                 }
@@ -246,17 +250,41 @@ impl Stack<'_> {
         g.clear();
         g.extend_from_slice(dout);
         let mut dx = dx;
+        // Whether `g` already holds the cotangent through layer l's activation: the product
+        // that produced it applies a ReLU's adjoint while storing.
+        let mut through_activation = false;
         for (l, layer) in self.layers.iter().enumerate().rev() {
             let (out_w, in_w) = (layer.dense.outputs, layer.dense.inputs);
-            if layer.act != Activation::Identity {
-                g[..out_w * n]
+            let g_main = &mut g[..out_w * n];
+            match layer.act {
+                _ if through_activation => {}
+                Activation::Identity => {}
+                Activation::Relu => {
+                    for (a, &y) in g_main.iter_mut().zip(&xs[l + 1][..out_w * n]) {
+                        if y <= T::ZERO {
+                            *a = T::ZERO;
+                        }
+                    }
+                }
+                _ => g_main
                     .iter_mut()
                     .zip(&ds[l][..out_w * n])
-                    .for_each(|(a, b)| *a *= b);
+                    .for_each(|(a, &b)| *a *= b),
             }
             let range = layer.offset..layer.offset + layer.dense.n_params();
             if l > 0 {
-                gx.resize(in_w * n, 0.0);
+                gx.resize(in_w * n, T::ZERO);
+                let prev = in_w - self.extra_rows;
+                // Layer l's input is layer l − 1's output (then the extra rows).
+                let below_is_relu = self.layers[l - 1].act == Activation::Relu;
+                let epilogue = if below_is_relu {
+                    Epilogue::PositiveMask {
+                        mask: &xs[l],
+                        rows: prev,
+                    }
+                } else {
+                    Epilogue::Store
+                };
                 layer.dense.backward_batch(
                     layer.params(params),
                     n,
@@ -265,9 +293,10 @@ impl Stack<'_> {
                     &mut dparams[range],
                     Some(gx),
                     false,
+                    epilogue,
                 );
-                let prev = in_w - self.extra_rows;
-                for (a, b) in dextra[..self.extra_rows * n]
+                through_activation = below_is_relu;
+                for (a, &b) in dextra[..self.extra_rows * n]
                     .iter_mut()
                     .zip(&gx[prev * n..in_w * n])
                 {
@@ -284,6 +313,7 @@ impl Stack<'_> {
                     &mut dparams[range],
                     dx.as_deref_mut(),
                     accumulate_dx,
+                    Epilogue::Store,
                 );
             }
         }
@@ -333,7 +363,16 @@ mod tests {
         d.forward_batch(&p, n, &x, &mut y);
         let mut dp = vec![0.0; d.n_params()];
         let mut dx = vec![0.0; d.inputs * n];
-        d.backward_batch(&p, n, &x, &dz, &mut dp, Some(&mut dx), false);
+        d.backward_batch(
+            &p,
+            n,
+            &x,
+            &dz,
+            &mut dp,
+            Some(&mut dx),
+            false,
+            Epilogue::Store,
+        );
 
         type D = DualSVec64<1>;
         let col = |m: &[f64], rows: usize, c: usize| -> Vec<f64> {

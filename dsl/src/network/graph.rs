@@ -1,6 +1,7 @@
 //! A message-passing network over the objects of a transition (the stacking network).
 
 use super::activation::Activation;
+use super::blocked::{self, Epilogue};
 use super::dense::{Dense, Layer, Stack, Tape};
 use super::kernel;
 use super::{Batch, BatchGrads, BindError, IoDims, Network, ObjectCount, ParamLayout, Sample};
@@ -728,9 +729,9 @@ impl Network for GraphNet {
                 kernel::gemm_abt(mw1, d, n_nodes, dpb, h, &mut dw0[d..], 2 * d);
                 let w0 = &params[first.offset..first.offset + w_len];
                 let wa = kernel::Strided::transposed(w0, 2 * d);
-                kernel::gemm_strided(d, n_nodes, mw1, wa, dpa, dh_prev, true);
+                blocked::gemm(d, n_nodes, mw1, wa, dpa, dh_prev, true, Epilogue::Store);
                 let wb = kernel::Strided::transposed(&w0[d..], 2 * d);
-                kernel::gemm_strided(d, n_nodes, mw1, wb, dpb, dh_prev, true);
+                blocked::gemm(d, n_nodes, mw1, wb, dpb, dh_prev, true, Epilogue::Store);
                 std::mem::swap(&mut s.dh, &mut s.dh_prev);
             }
 

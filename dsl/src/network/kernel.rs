@@ -1,25 +1,38 @@
 //! Small dense matrix kernels for the batched layers.
 //!
-//! The products go to `matrixmultiply` (runtime AVX2/FMA/AVX-512 dispatch) through two audited
-//! unsafe calls (its `dgemm` and `sgemm`); the elementwise passes are safe Rust that LLVM
-//! vectorises, compiled once per instruction set by [`multiversion`] and picked at run time.
+//! The products are the register-blocked kernels of [`blocked`](super::blocked), vectorised by
+//! `pulp` with run-time dispatch; the elementwise passes are safe Rust that LLVM vectorises,
+//! compiled once per instruction set by [`multiversion`] and picked at run time. Nothing here
+//! is `unsafe`.
 //!
-//! Everything is generic over [`Real`]: `f64` for every pass with gradients, and `f32` for
-//! forward passes of networks that opt into it (see
-//! [`Precision`](super::Precision)), which halves the work per multiply–add.
+//! Everything is generic over [`Real`]: `f64` by default, and `f32` for the passes of networks
+//! that opt into it (see [`Precision`](super::Precision)), which halves the work per
+//! multiply–add.
 //!
 //! All matrices are row-major. Batched activations are stored *feature-major* (`features × n`,
 //! one row per feature, one column per sample/node/edge) so that the long batch dimension is the
 //! contiguous, vectorised one.
 
 use super::activation::Activation;
+use super::blocked::Epilogue;
 use multiversion::multiversion;
+use pulp::Simd;
 use std::fmt::Debug;
-use std::ops::{Add, AddAssign};
+use std::ops::{Add, AddAssign, Mul, MulAssign};
 
 /// A floating-point type the batched kernels run in (`f64` or `f32`).
 pub(crate) trait Real:
-    Copy + Default + Debug + PartialOrd + Add<Output = Self> + AddAssign + Send + Sync + 'static
+    Copy
+    + Default
+    + Debug
+    + PartialOrd
+    + Add<Output = Self>
+    + AddAssign
+    + Mul<Output = Self>
+    + MulAssign
+    + Send
+    + Sync
+    + 'static
 {
     /// 0.
     const ZERO: Self;
@@ -32,49 +45,77 @@ pub(crate) trait Real:
     /// `self · a + b` with one rounding (an FMA instruction where the CPU has one; a correctly
     /// rounded software FMA otherwise, so every machine gets the same bits).
     fn mul_add(self, a: Self, b: Self) -> Self;
-    /// `C ← A·B + β·C` with β = 1 when `accumulate`, else 0, on matrixmultiply's kernels.
-    fn packed_gemm(
-        dims: (usize, usize, usize),
-        a: (&[Self], isize, isize),
-        b: (&[Self], isize, isize),
-        accumulate: bool,
-        c: (&mut [Self], isize, isize),
-    );
+    /// A vector of this type for the instruction set `S`.
+    type Vector<S: Simd>: Copy;
+    /// `S`'s vector lanes of this type.
+    fn lanes<S: Simd>() -> usize;
+    /// Every lane `x`.
+    fn splat<S: Simd>(simd: S, x: Self) -> Self::Vector<S>;
+    /// `a·b + c` lane by lane with one rounding.
+    fn fma<S: Simd>(
+        simd: S,
+        a: Self::Vector<S>,
+        b: Self::Vector<S>,
+        c: Self::Vector<S>,
+    ) -> Self::Vector<S>;
+    /// `a + b` lane by lane.
+    fn add_v<S: Simd>(simd: S, a: Self::Vector<S>, b: Self::Vector<S>) -> Self::Vector<S>;
+    /// `a` where `mask > 0`, else 0, lane by lane (ReLU when `mask` is `a`; its adjoint when
+    /// `mask` is the layer's output).
+    fn where_positive<S: Simd>(
+        simd: S,
+        mask: Self::Vector<S>,
+        a: Self::Vector<S>,
+    ) -> Self::Vector<S>;
+    /// The sum of the lanes (in `S`'s fixed order).
+    fn lane_sum<S: Simd>(simd: S, v: Self::Vector<S>) -> Self;
+    /// The whole vectors at the front of `x` and the remaining elements.
+    fn vectors<S: Simd>(x: &[Self]) -> (&[Self::Vector<S>], &[Self]);
+    /// [`vectors`](Real::vectors) of a mutable slice.
+    fn vectors_mut<S: Simd>(x: &mut [Self]) -> (&mut [Self::Vector<S>], &mut [Self]);
 }
 
-/// Checks that every element a `C ← A·B + β·C` of these shapes and strides reads or writes lies
-/// inside its slice, with overflow-checked index arithmetic.
-fn check_operands<T>(
-    (m, k, n): (usize, usize, usize),
-    (a, rsa, csa): (&[T], isize, isize),
-    (b, rsb, csb): (&[T], isize, isize),
-    (c, rsc, csc): (&[T], isize, isize),
-) {
-    // The largest index a rows × cols operand touches, plus one.
-    let extent = |rows: usize, cols: usize, rs: isize, cs: isize| -> usize {
-        let far = |count: usize, stride: isize| {
-            (count - 1)
-                .checked_mul(usize::try_from(stride).expect("positive stride"))
-                .expect("operand extent overflows")
-        };
-        far(rows, rs)
-            .checked_add(far(cols, cs))
-            .and_then(|e| e.checked_add(1))
-            .expect("operand extent overflows")
-    };
-    assert!(m > 0 && k > 0 && n > 0);
-    assert!([rsa, csa, rsb, csb, rsc, csc].iter().all(|&s| s >= 1));
-    assert!(a.len() >= extent(m, k, rsa, csa), "A too short");
-    assert!(b.len() >= extent(k, n, rsb, csb), "B too short");
-    assert!(c.len() >= extent(m, n, rsc, csc), "C too short");
-}
-
-/// `Real` for a float type whose packed product is `matrixmultiply::$gemm`.
+/// `Real` for a float type, with the names of pulp's vector operations on it.
 macro_rules! impl_real {
-    ($t:ty, $gemm:ident) => {
+    ($t:ty, $v:ident, $lanes:ident, $splat:ident, $fma:ident, $add:ident,
+     $greater:ident, $select:ident, $sum:ident, $split:ident, $split_mut:ident) => {
         impl Real for $t {
             const ZERO: $t = 0.0;
             const ONE: $t = 1.0;
+            type Vector<S: Simd> = S::$v;
+            #[inline(always)]
+            fn lanes<S: Simd>() -> usize {
+                S::$lanes
+            }
+            #[inline(always)]
+            fn splat<S: Simd>(simd: S, x: $t) -> S::$v {
+                simd.$splat(x)
+            }
+            #[inline(always)]
+            fn fma<S: Simd>(simd: S, a: S::$v, b: S::$v, c: S::$v) -> S::$v {
+                simd.$fma(a, b, c)
+            }
+            #[inline(always)]
+            fn add_v<S: Simd>(simd: S, a: S::$v, b: S::$v) -> S::$v {
+                simd.$add(a, b)
+            }
+            #[inline(always)]
+            fn where_positive<S: Simd>(simd: S, mask: S::$v, a: S::$v) -> S::$v {
+                let zero = simd.$splat(0.0);
+                simd.$select(simd.$greater(mask, zero), a, zero)
+            }
+            #[inline(always)]
+            fn lane_sum<S: Simd>(simd: S, v: S::$v) -> $t {
+                simd.$sum(v)
+            }
+            #[inline(always)]
+            fn vectors<S: Simd>(x: &[$t]) -> (&[S::$v], &[$t]) {
+                S::$split(x)
+            }
+            #[inline(always)]
+            fn vectors_mut<S: Simd>(x: &mut [$t]) -> (&mut [S::$v], &mut [$t]) {
+                S::$split_mut(x)
+            }
             fn from_f64(v: f64) -> $t {
                 v as $t
             }
@@ -84,44 +125,36 @@ macro_rules! impl_real {
             fn mul_add(self, a: $t, b: $t) -> $t {
                 <$t>::mul_add(self, a, b)
             }
-            /// One of the workspace's two unsafe calls (`dgemm` and `sgemm`, written once here).
-            #[allow(unsafe_code)]
-            fn packed_gemm(
-                (m, k, n): (usize, usize, usize),
-                (a, rsa, csa): (&[$t], isize, isize),
-                (b, rsb, csb): (&[$t], isize, isize),
-                accumulate: bool,
-                (c, rsc, csc): (&mut [$t], isize, isize),
-            ) {
-                check_operands((m, k, n), (a, rsa, csa), (b, rsb, csb), (c, rsc, csc));
-                // SAFETY: `check_operands` bounds every element matrixmultiply reads (A: m × k,
-                // B: k × n) or writes (C: m × n) by the lengths of the borrowed slices; C is
-                // borrowed mutably, so it aliases neither A nor B.
-                unsafe {
-                    matrixmultiply::$gemm(
-                        m,
-                        k,
-                        n,
-                        1.0,
-                        a.as_ptr(),
-                        rsa,
-                        csa,
-                        b.as_ptr(),
-                        rsb,
-                        csb,
-                        if accumulate { 1.0 } else { 0.0 },
-                        c.as_mut_ptr(),
-                        rsc,
-                        csc,
-                    );
-                }
-            }
         }
     };
 }
 
-impl_real!(f64, dgemm);
-impl_real!(f32, sgemm);
+impl_real!(
+    f64,
+    f64s,
+    F64_LANES,
+    splat_f64s,
+    mul_add_f64s,
+    add_f64s,
+    greater_than_f64s,
+    select_f64s,
+    reduce_sum_f64s,
+    as_simd_f64s,
+    as_mut_simd_f64s
+);
+impl_real!(
+    f32,
+    f32s,
+    F32_LANES,
+    splat_f32s,
+    mul_add_f32s,
+    add_f32s,
+    greater_than_f32s,
+    select_f32s,
+    reduce_sum_f32s,
+    as_simd_f32s,
+    as_mut_simd_f32s
+);
 
 /// A matrix operand read through (row, column) strides: element `(i, p)` is `data[i·rs + p·cs]`.
 #[derive(Clone, Copy, Debug)]
@@ -148,6 +181,31 @@ impl<'a, T> Strided<'a, T> {
             cs: ld,
         }
     }
+    /// A matrix with element `(i, p)` at `data[i·rs + p·cs]`.
+    #[cfg(test)]
+    pub fn with_strides(data: &'a [T], rs: usize, cs: usize) -> Self {
+        Strided { data, rs, cs }
+    }
+    /// The length of the underlying slice.
+    pub fn len(&self) -> usize {
+        self.data.len()
+    }
+    /// The distance between consecutive rows.
+    pub fn row_stride(&self) -> usize {
+        self.rs
+    }
+    /// The distance between consecutive columns.
+    pub fn col_stride(&self) -> usize {
+        self.cs
+    }
+}
+
+impl<T: Copy> Strided<'_, T> {
+    /// Element `(i, p)`.
+    #[inline(always)]
+    pub fn at(&self, i: usize, p: usize) -> T {
+        self.data[i * self.rs + p * self.cs]
+    }
 }
 
 /// `C = A·B` (or `C += A·B` when `accumulate`), with `A` `m × k` (row stride `lda`),
@@ -163,124 +221,8 @@ pub(crate) fn gemm<T: Real>(
     accumulate: bool,
 ) {
     assert!(lda >= k, "row stride {lda} < k {k}");
-    gemm_strided(m, n, k, Strided::rows(a, lda), b, c, accumulate);
-}
-
-/// `C = A·B` (or `C += A·B` when `accumulate`) for a strided `A` (`m × k`) — e.g. the transpose
-/// of a weight matrix in the adjoint `dX = Wᵀ·dZ`, which the packing GEMM reads in place.
-///
-/// Runs on `matrixmultiply`'s packed kernels, which select AVX2/FMA (or AVX-512 where
-/// available) at run time.
-pub(crate) fn gemm_strided<T: Real>(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: Strided<'_, T>,
-    b: &[T],
-    c: &mut [T],
-    accumulate: bool,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    let c = &mut c[..m * n];
-    if k == 0 {
-        if !accumulate {
-            c.fill(T::ZERO);
-        }
-        return;
-    }
-    let b = &b[..k * n];
-    let stride = |s: usize| isize::try_from(s).expect("stride fits isize");
-    T::packed_gemm(
-        (m, k, n),
-        (a.data, stride(a.rs), stride(a.cs)),
-        (b, stride(n), 1),
-        accumulate,
-        (c, stride(n), 1),
-    );
-}
-
-/// Columns of C one register block of [`gemm_few_rows`] produces: four 512-bit vectors of `f32`
-/// per row, so that two rows give eight independent multiply–add chains (enough to hide the
-/// FMA latency on both ports).
-const FEW_ROWS_LANES: usize = 64;
-
-/// `C = A·B` for an `A` of at most four rows (`m × k`, row stride `lda`), `B` `k × n` and `C`
-/// `m × n` contiguous — e.g. an output layer of two units, for which a packed kernel's 16-row
-/// tiles would be mostly padding. Each block of 16 columns of `C` is accumulated in registers
-/// over the whole of `k`, in order `p = 0, 1, …` with fused multiply–adds; the last partial
-/// block likewise.
-pub(crate) fn gemm_few_rows<T: Real>(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[T],
-    lda: usize,
-    b: &[T],
-    c: &mut [T],
-) {
-    assert!(
-        m <= 4 && lda >= k,
-        "gemm_few_rows: {m} rows, row stride {lda} < k {k}"
-    );
-    if m == 0 || n == 0 {
-        return;
-    }
-    let (a, b, c) = (&a[..(m - 1) * lda + k], &b[..k * n], &mut c[..m * n]);
-    match m {
-        1 => few_rows::<T, 1>(n, k, a, lda, b, c),
-        2 => few_rows::<T, 2>(n, k, a, lda, b, c),
-        3 => few_rows::<T, 3>(n, k, a, lda, b, c),
-        _ => few_rows::<T, 4>(n, k, a, lda, b, c),
-    }
-}
-
-#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn few_rows<T: Real, const M: usize>(
-    n: usize,
-    k: usize,
-    a: &[T],
-    lda: usize,
-    b: &[T],
-    c: &mut [T],
-) {
-    const L: usize = FEW_ROWS_LANES;
-    let mut c0 = 0;
-    while c0 + L <= n {
-        let mut acc = [[T::ZERO; L]; M];
-        for p in 0..k {
-            let row: &[T; L] = b[p * n + c0..p * n + c0 + L]
-                .try_into()
-                .expect("block of L columns");
-            for (i, acc_i) in acc.iter_mut().enumerate() {
-                let w = a[i * lda + p];
-                for (v, &x) in acc_i.iter_mut().zip(row) {
-                    *v = w.mul_add(x, *v);
-                }
-            }
-        }
-        for (i, acc_i) in acc.iter().enumerate() {
-            c[i * n + c0..i * n + c0 + L].copy_from_slice(acc_i);
-        }
-        c0 += L;
-    }
-    let rest = n - c0;
-    if rest > 0 {
-        let mut acc = [[T::ZERO; L]; M];
-        for p in 0..k {
-            let row = &b[p * n + c0..p * n + n];
-            for (i, acc_i) in acc.iter_mut().enumerate() {
-                let w = a[i * lda + p];
-                for (v, &x) in acc_i.iter_mut().zip(row) {
-                    *v = w.mul_add(x, *v);
-                }
-            }
-        }
-        for (i, acc_i) in acc.iter().enumerate() {
-            c[i * n + c0..i * n + n].copy_from_slice(&acc_i[..rest]);
-        }
-    }
+    let a = Strided::rows(a, lda);
+    super::blocked::gemm(m, n, k, a, b, c, accumulate, Epilogue::Store);
 }
 
 /// One dense layer on a batch: `Y = act(W·X + b·1ᵀ)` with `W` `m × k` (contiguous), `X`
@@ -299,50 +241,26 @@ pub(crate) fn affine_act<T: Real>(
     derivs: Option<&mut [T]>,
 ) {
     let y = &mut y[..m * n];
-    gemm(m, n, k, w, k, x, y, false);
-    // The bias is added after the product, in the same pass as the activation: one rounded
-    // addition, exactly as when the product is accumulated onto bias-filled rows.
+    let bias = &bias[..m];
+    let w = Strided::rows(w, k);
+    let relu = act == Activation::Relu;
+    // The bias is added after the product (one rounded addition) and ReLU applied, while the
+    // block is in registers; smooth activations take a separate pass.
+    super::blocked::gemm(m, n, k, w, x, y, false, Epilogue::Bias { bias, relu });
     match (act, derivs) {
-        (Activation::Relu, Some(d)) => bias_relu_with_mask(&bias[..m], n, y, &mut d[..m * n]),
-        (Activation::Relu, None) => bias_relu(&bias[..m], n, y),
-        (act, derivs) => {
-            add_to_rows(&bias[..m], n, y);
-            match derivs {
-                Some(d) => activate_with_derivative(act, y, &mut d[..m * n]),
-                None => activate(act, y),
+        (_, None) if relu || act == Activation::Identity => {}
+        (Activation::Identity, Some(d)) => d[..m * n].fill(T::ONE),
+        (Activation::Relu, Some(d)) => {
+            for (dv, &v) in d[..m * n].iter_mut().zip(y.iter()) {
+                *dv = if v > T::ZERO { T::ONE } else { T::ZERO };
             }
         }
+        (act, Some(d)) => activate_with_derivative(act, y, &mut d[..m * n]),
+        (act, None) => activate(act, y),
     }
 }
 
-/// `C += A·Bᵀ` with `A` `m × k`, `B` `n × k` (both contiguous) and `C` `m × n` with row stride
-/// `ldc` — the weight-gradient product `dW += dZ·Xᵀ`, reducing over the batch.
-pub(crate) fn gemm_abt(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[f64],
-    b: &[f64],
-    c: &mut [f64],
-    ldc: usize,
-) {
-    if m == 0 || n == 0 || k == 0 {
-        return;
-    }
-    assert!(ldc >= n, "row stride {ldc} < n {n}");
-    let a = &a[..m * k];
-    let b = &b[..n * k];
-    let c = &mut c[..(m - 1) * ldc + n];
-    let stride = |s: usize| isize::try_from(s).expect("stride fits isize");
-    // Bᵀ is B read with row stride 1 and column stride k.
-    f64::packed_gemm(
-        (m, k, n),
-        (a, stride(k), 1),
-        (b, 1, stride(k)),
-        true,
-        (c, stride(ldc), 1),
-    );
-}
+pub(crate) use super::blocked::gemm_abt;
 
 /// `dst[c][r] = src[r * lds + c]` for an `rows × cols` block of `src`; `dst` is `cols × rows`.
 pub(crate) fn transpose(rows: usize, cols: usize, src: &[f64], lds: usize, dst: &mut [f64]) {
@@ -407,14 +325,15 @@ fn bias_relu_with_mask<T: Real>(bias: &[T], n: usize, c: &mut [T], d: &mut [T]) 
 }
 
 /// Adds a latent-grid layer's context and latent terms to its per-pair product `y`
-/// (`m × n_t·n_z`, column `t·n_z + p`), then applies ReLU when `relu`:
-/// `y[i][t·n_z + p] ← y[i][t·n_z + p] + (c[i][t] + d_t[i][p])`, where `c` is `m × n_t` and
-/// `d_t` is block `latent_of[t]` (`m × n_z`) of `latent_terms`.
+/// (`m × n_t·n_z`, column `t·n_z + p`) for contexts `t0..t0 + n_t`, then applies ReLU when
+/// `relu`: `y[i][t·n_z + p] ← y[i][t·n_z + p] + (c[i][t0 + t] + d_t[i][p])`, where `c` is
+/// `context_terms` (row stride `ld`) and `d_t` is block `latent_of[t]` (`m × n_z`) of
+/// `latent_terms`.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 pub(crate) fn add_grid_terms<T: Real>(
     (m, n_t, n_z): (usize, usize, usize),
     y: &mut [T],
-    context_terms: &[T],
+    (context_terms, ld, t0): (&[T], usize, usize),
     latent_terms: &[T],
     latent_of: &[usize],
     relu: bool,
@@ -423,7 +342,7 @@ pub(crate) fn add_grid_terms<T: Real>(
     for i in 0..m {
         let y_i = &mut y[i * n..(i + 1) * n];
         for ((t, y_it), &b) in y_i.chunks_exact_mut(n_z).enumerate().zip(latent_of) {
-            let c = context_terms[i * n_t + t];
+            let c = context_terms[i * ld + t0 + t];
             let d = &latent_terms[(b * m + i) * n_z..(b * m + i + 1) * n_z];
             if relu {
                 for (v, &dv) in y_it.iter_mut().zip(d) {
@@ -466,12 +385,12 @@ pub(crate) fn activate_with_derivative<T: Real>(act: Activation, y: &mut [T], d:
 }
 
 /// `out[r] += Σ_c z[r][c]` for a `out.len() × n` matrix `z` — the bias gradient.
-pub(crate) fn add_row_sums(z: &[f64], n: usize, out: &mut [f64]) {
+pub(crate) fn add_row_sums<T: Real>(z: &[T], n: usize, out: &mut [T]) {
     if n == 0 {
         return;
     }
     for (row, o) in z.chunks_exact(n).zip(out.iter_mut()) {
-        let mut acc = [0.0f64; 4];
+        let mut acc = [T::ZERO; 4];
         let mut chunks = row.chunks_exact(4);
         for ch in &mut chunks {
             for l in 0..4 {
@@ -505,120 +424,6 @@ mod tests {
 
     fn rand_vec(rng: &mut rand::rngs::ChaCha8Rng, len: usize) -> Vec<f64> {
         (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
-    }
-
-    /// A random `m × k` A (row stride `lda`), a random `k × n` B, and their naive product.
-    fn random_product(
-        rng: &mut rand::rngs::ChaCha8Rng,
-        (m, n, k): (usize, usize, usize),
-        lda: usize,
-    ) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
-        let a = rand_vec(rng, m * lda);
-        let b = rand_vec(rng, k * n);
-        let want = naive(m, n, k, &a, lda, &b);
-        (a, b, want)
-    }
-
-    #[test]
-    fn gemm_matches_naive_on_ragged_shapes() {
-        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(1);
-        for &(m, n, k) in &[
-            (1, 1, 1),
-            (5, 13, 3),
-            (4, 8, 7),
-            (7, 21, 18),
-            (3, 2, 0),
-            (9, 4, 5),
-            (6, 7, 5),
-            (2, 6, 3),
-        ] {
-            let lda = k + 2;
-            let (a, b, want) = random_product(&mut rng, (m, n, k), lda);
-            let mut c = rand_vec(&mut rng, m * n);
-            let c0 = c.clone();
-            gemm(m, n, k, &a, lda, &b, &mut c, true);
-            for i in 0..m * n {
-                // Sums of ≤ 18 products of numbers in [-1, 1]: rounding error ≪ 1e-13.
-                assert!((c[i] - c0[i] - want[i]).abs() < 1e-13);
-            }
-            gemm(m, n, k, &a, lda, &b, &mut c, false);
-            for i in 0..m * n {
-                assert!((c[i] - want[i]).abs() < 1e-13);
-            }
-        }
-    }
-
-    #[test]
-    fn few_rows_matches_naive_in_both_precisions() {
-        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(3);
-        for &(m, n, k) in &[
-            (1, 1, 1),
-            (2, 64, 66),
-            (2, 1344, 64),
-            (3, 70, 5),
-            (4, 129, 17),
-        ] {
-            let lda = k + 3;
-            let (a, b, want) = random_product(&mut rng, (m, n, k), lda);
-            let mut c = vec![f64::NAN; m * n];
-            gemm_few_rows(m, n, k, &a, lda, &b, &mut c);
-            for i in 0..m * n {
-                // ≤ 66 products of numbers in [-1, 1]: rounding differences ≪ 1e-12.
-                assert!((c[i] - want[i]).abs() < 1e-12, "{m}×{n}×{k} at {i}");
-            }
-            let a32: Vec<f32> = a.iter().map(|&v| v as f32).collect();
-            let b32: Vec<f32> = b.iter().map(|&v| v as f32).collect();
-            let mut c32 = vec![f32::NAN; m * n];
-            gemm_few_rows(m, n, k, &a32, lda, &b32, &mut c32);
-            for i in 0..m * n {
-                // f32 inputs and sums: 66 terms × 6e-8 relative rounding each < 1e-5.
-                assert!(
-                    (f64::from(c32[i]) - want[i]).abs() < 1e-5,
-                    "f32 {m}×{n}×{k} at {i}"
-                );
-            }
-        }
-    }
-
-    #[test]
-    fn gemm_abt_matches_naive() {
-        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(2);
-        for &(m, n, k) in &[(1, 1, 1), (5, 3, 13), (4, 2, 8), (7, 5, 161)] {
-            let ldc = n + 1;
-            let a = rand_vec(&mut rng, m * k);
-            let b = rand_vec(&mut rng, n * k);
-            let mut c = rand_vec(&mut rng, m * ldc);
-            let c0 = c.clone();
-            gemm_abt(m, n, k, &a, &b, &mut c, ldc);
-            for i in 0..m {
-                for j in 0..n {
-                    let want: f64 = (0..k).map(|p| a[i * k + p] * b[j * k + p]).sum();
-                    // ≤ 161 terms of magnitude ≤ 1: differences in summation order ≪ 1e-12.
-                    assert!((c[i * ldc + j] - c0[i * ldc + j] - want).abs() < 1e-12);
-                }
-                // The padding column is untouched.
-                assert_eq!(c[i * ldc + n], c0[i * ldc + n]);
-            }
-        }
-    }
-
-    #[test]
-    fn transposed_operand_is_read_in_place() {
-        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(5);
-        for &(m, n, k) in &[(1, 1, 1), (18, 160, 64), (3, 7, 5), (66, 9, 2)] {
-            // W is k × m row-major; the product uses Wᵀ (m × k) without copying it.
-            let w = rand_vec(&mut rng, k * m);
-            let b = rand_vec(&mut rng, k * n);
-            let mut wt = vec![0.0; m * k];
-            transpose(k, m, &w, m, &mut wt);
-            let want = naive(m, n, k, &wt, k, &b);
-            let mut c = vec![f64::NAN; m * n];
-            gemm_strided(m, n, k, Strided::transposed(&w, m), &b, &mut c, false);
-            for i in 0..m * n {
-                // ≤ 64 products of numbers in [-1, 1]: rounding differences ≪ 1e-12.
-                assert!((c[i] - want[i]).abs() < 1e-12, "{m}×{n}×{k} at {i}");
-            }
-        }
     }
 
     /// The fused bias + activation pass gives the generic activation of the pre-activation,

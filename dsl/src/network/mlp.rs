@@ -46,6 +46,9 @@ pub struct Mlp {
     /// Precision of forward-only passes.
     #[serde(default)]
     forward_precision: Precision,
+    /// Precision of passes with gradients.
+    #[serde(default)]
+    gradient_precision: Precision,
     /// The model's dimensions, once bound.
     #[serde(default)]
     dims: Option<IoDims>,
@@ -60,12 +63,12 @@ impl Mlp {
             activation: Activation::Relu,
             reinject_latents: false,
             forward_precision: Precision::F64,
+            gradient_precision: Precision::F64,
             dims: None,
         }
     }
 
-    /// Sets the precision of forward-only passes (default [`Precision::F64`]); passes with
-    /// gradients always run in `f64`.
+    /// Sets the precision of forward-only passes (default [`Precision::F64`]).
     pub fn forward_precision(self, forward_precision: Precision) -> Self {
         Mlp {
             forward_precision,
@@ -73,9 +76,25 @@ impl Mlp {
         }
     }
 
+    /// Sets the precision of passes with gradients (training, VI, MALA, design refinement;
+    /// default [`Precision::F64`], which keeps the adjoint exact). In `f32` the forward and
+    /// adjoint products run in `f32` and the parameter gradient is accumulated into the
+    /// caller's `f64` vector, as mixed-precision frameworks do.
+    pub fn gradient_precision(self, gradient_precision: Precision) -> Self {
+        Mlp {
+            gradient_precision,
+            ..self
+        }
+    }
+
     /// The precision of forward-only passes.
     pub fn precision(&self) -> Precision {
         self.forward_precision
+    }
+
+    /// The precision of passes with gradients.
+    pub fn precision_of_gradients(&self) -> Precision {
+        self.gradient_precision
     }
 
     /// Sets the hidden layers' activation.
@@ -168,13 +187,27 @@ struct Scratch {
     tape32: Tape<f32>,
     extra32: Vec<f32>,
     params32: Vec<f32>,
-    out: Vec<f64>,
-    dout: Vec<f64>,
-    g: Vec<f64>,
-    dx0: Vec<f64>,
-    dextra: Vec<f64>,
+    /// The `f32` adjoint's parameter gradient, added into the caller's `f64` one.
+    dparams32: Vec<f32>,
+    vjp: AdjointScratch<f64>,
+    vjp32: AdjointScratch<f32>,
     grid: GridScratch<f64>,
     grid32: GridScratch<f32>,
+}
+
+/// Buffers of the adjoint pass in `T` ([`Mlp::adjoint`]).
+#[derive(Debug, Default)]
+struct AdjointScratch<T> {
+    tape: Tape<T>,
+    extra: Vec<T>,
+    /// Outputs and their cotangents, sample-major, as the callback sees them.
+    out: Vec<f64>,
+    dout: Vec<f64>,
+    /// The output cotangent, feature-major.
+    g: Vec<T>,
+    /// Cotangents of the first layer's input and of the re-injected rows.
+    dx0: Vec<T>,
+    dextra: Vec<T>,
 }
 
 /// One layer's context and latent terms in a latent-grid pass.
@@ -194,13 +227,17 @@ struct GridScratch<T> {
     contexts: Vec<T>,
     /// The varying latents, feature-major `d × n_latents`.
     latents: Vec<T>,
-    /// The current layer's parts of the pre-activation that depend on the context or the latent
-    /// only.
-    terms: GridTerms<T>,
-    /// Hidden layers, ping-pong, `width × pairs` (column `t·n_latents + p`).
+    /// Each layer's parts of the pre-activation that depend on the context or the latent only.
+    terms: Vec<GridTerms<T>>,
+    /// Hidden layers of one chunk of contexts, ping-pong, `width × pairs` (column
+    /// `t·n_latents + p`).
     hidden: Vec<T>,
     next: Vec<T>,
 }
+
+/// Pairs one chunk of a latent-grid pass covers at most (unless one context has more latents):
+/// a 64-wide `f32` layer over them takes 512 KiB, so both ping-pong buffers stay in L2.
+const GRID_CHUNK_PAIRS: usize = 2048;
 
 thread_local! {
     static SCRATCH: Cell<Scratch> = Cell::new(Scratch::default());
@@ -251,21 +288,26 @@ impl Mlp {
 }
 
 impl Mlp {
-    /// The outputs at every pair of `grid`, feature-major `outputs × pairs` in `s.hidden`.
+    /// The outputs at every pair of `grid`, sample-major (`pairs × outputs`) into `out`.
     ///
     /// Layer `l`'s pre-activation at pair `(t, p)` is `W_h·h(t, p) + c(t) + d(p)`: the weights
     /// on the previous hidden layer times its value, plus a context term `c` (bias and the
     /// fixed objects' inputs) and a latent term `d` (the weights on the varying slots times
     /// `z_p`). Only the first is per pair, so the first layer needs no per-pair product at all
     /// and later layers multiply the hidden width only.
-    fn grid_pass<T: Real>(&self, params: &[T], grid: &LatentGrid<'_>, s: &mut GridScratch<T>) {
+    fn grid_pass<T: Real>(
+        &self,
+        params: &[T],
+        grid: &LatentGrid<'_>,
+        s: &mut GridScratch<T>,
+        out: &mut [f64],
+    ) {
         let io = self.io();
         let (k, extra, in0) = self.shape();
         let d = io.latent;
         let (g, kf, kl) = (io.globals, k * io.object_features, k * d);
         let ctx = grid.contexts;
         let (n_t, n_z) = (ctx.len(), grid.n_latents());
-        let n = n_t * n_z;
         debug_assert_eq!(ctx.total_objects(), n_t * k, "Mlp grid object count");
         assert_eq!(
             grid.slots.len(),
@@ -319,7 +361,11 @@ impl Mlp {
             .iter_mut()
             .filter(|b| **b == usize::MAX)
             .for_each(|b| *b = zero_block);
-        for (l, layer) in self.layers().iter().enumerate() {
+        let layers = self.layers();
+        if s.terms.len() < layers.len() {
+            s.terms.resize_with(layers.len(), GridTerms::default);
+        }
+        for (l, (layer, terms)) in layers.iter().zip(&mut s.terms).enumerate() {
             let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
             let p = &params[layer.offset..layer.offset + layer.dense.n_params()];
             let (w, bias) = (layer.dense.weights(p), layer.dense.bias(p));
@@ -327,7 +373,6 @@ impl Mlp {
             // rows after the hidden ones.
             let latent_col = if l == 0 { g + kf } else { inputs - extra };
             let reads_latents = d > 0 && if l == 0 { kl > 0 } else { extra > 0 };
-            let terms = &mut s.terms;
             terms.context.clear();
             terms.context.resize(m * n_t, T::ZERO);
             if l == 0 {
@@ -384,33 +429,54 @@ impl Mlp {
                     }
                 }
             }
-            // Every entry is written below (by the product with the previous hidden layer, which
-            // later layers read through their first `inputs − extra` columns, or zeroed for the
-            // first layer).
-            let hidden_width = inputs - extra;
-            if s.next.len() < m * n {
-                s.next.resize(m * n, T::ZERO);
+        }
+        // The per-pair part, a chunk of contexts at a time so that the layers' activations stay
+        // in cache between the product and the terms.
+        let o = io.outputs;
+        let chunk = (GRID_CHUNK_PAIRS / n_z.max(1)).max(1);
+        for t0 in (0..n_t).step_by(chunk) {
+            let t1 = (t0 + chunk).min(n_t);
+            let pairs = (t1 - t0) * n_z;
+            for (l, (layer, terms)) in layers.iter().zip(&s.terms).enumerate() {
+                let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
+                let w = layer
+                    .dense
+                    .weights(&params[layer.offset..layer.offset + layer.dense.n_params()]);
+                // Every entry is written below (by the product with the previous hidden layer,
+                // which later layers read through their first `inputs − extra` columns, or
+                // zeroed for the first layer).
+                if s.next.len() < m * pairs {
+                    s.next.resize(m * pairs, T::ZERO);
+                }
+                let next = &mut s.next[..m * pairs];
+                if l == 0 {
+                    next.fill(T::ZERO);
+                } else {
+                    let hidden_width = inputs - extra;
+                    kernel::gemm(m, pairs, hidden_width, w, inputs, &s.hidden, next, false);
+                }
+                let relu = layer.act == super::Activation::Relu;
+                kernel::add_grid_terms(
+                    (m, t1 - t0, n_z),
+                    next,
+                    (&terms.context, n_t, t0),
+                    &terms.latent,
+                    &latent_of[t0..t1],
+                    relu,
+                );
+                if !relu {
+                    kernel::activate(layer.act, next);
+                }
+                std::mem::swap(&mut s.hidden, &mut s.next);
             }
-            if l == 0 {
-                s.next[..m * n].fill(T::ZERO);
-            } else if m <= 4 {
-                kernel::gemm_few_rows(m, n, hidden_width, w, inputs, &s.hidden, &mut s.next);
-            } else {
-                kernel::gemm(m, n, hidden_width, w, inputs, &s.hidden, &mut s.next, false);
-            }
-            let relu = layer.act == super::Activation::Relu;
-            kernel::add_grid_terms(
-                (m, n_t, n_z),
-                &mut s.next,
-                &terms.context,
-                &terms.latent,
-                &latent_of,
-                relu,
+            let rows = t0 * n_z..t1 * n_z;
+            kernel::transpose_convert(
+                o,
+                pairs,
+                &s.hidden,
+                pairs,
+                &mut out[rows.start * o..rows.end * o],
             );
-            if !relu {
-                kernel::activate(layer.act, &mut s.next[..m * n]);
-            }
-            std::mem::swap(&mut s.hidden, &mut s.next);
         }
     }
 }
@@ -550,76 +616,114 @@ impl Network for Mlp {
                 return;
             }
             match self.forward_precision {
-                Precision::F64 => {
-                    self.grid_pass(params, grid, &mut s.grid);
-                    kernel::transpose(o, n, &s.grid.hidden, n, out);
-                }
+                Precision::F64 => self.grid_pass(params, grid, &mut s.grid, out),
                 Precision::F32 => {
                     s.params32.clear();
                     s.params32.extend(params.iter().map(|&v| v as f32));
-                    self.grid_pass(&s.params32, grid, &mut s.grid32);
-                    kernel::transpose_convert(o, n, &s.grid32.hidden, n, out);
+                    self.grid_pass(&s.params32, grid, &mut s.grid32, out);
                 }
             }
         });
     }
 
-    /// Adjoint pass: one matrix product per layer and direction over the whole batch.
-    fn vjp_batch<F>(&self, params: &[f64], batch: &Batch, mut cotangent: F, grads: &mut BatchGrads)
+    /// Adjoint pass: one matrix product per layer and direction over the whole batch, in
+    /// the [gradient precision](Mlp::gradient_precision).
+    fn vjp_batch<F>(&self, params: &[f64], batch: &Batch, cotangent: F, grads: &mut BatchGrads)
     where
         F: FnMut(&[f64], &mut [f64]),
     {
-        with_scratch(|s| {
-            let d = self.io();
-            let (k, extra, in0) = self.shape();
-            let n = batch.len();
-            let o = d.outputs;
-            let layers = self.forward_tape(params, batch, &mut s.tape, &mut s.extra, true);
-            s.out.clear();
-            s.out.resize(n * o, 0.0);
-            kernel::transpose(o, n, s.tape.output(&layers), n, &mut s.out);
-            s.dout.clear();
-            s.dout.resize(n * o, 0.0);
-            cotangent(&s.out, &mut s.dout);
-            s.g.resize(o * n, 0.0);
-            kernel::transpose(n, o, &s.dout, o, &mut s.g);
-            s.dx0.resize(in0 * n, 0.0);
-            s.dextra.clear();
-            s.dextra.resize(extra * n, 0.0);
-            Stack {
-                layers: &layers,
-                extra_rows: extra,
+        with_scratch(|s| match self.gradient_precision {
+            Precision::F64 => {
+                let mut dparams = std::mem::take(&mut grads.params);
+                self.adjoint(params, batch, cotangent, &mut dparams, grads, &mut s.vjp);
+                grads.params = dparams;
             }
-            .backward(
-                params,
-                &mut s.tape,
-                &s.g,
-                &mut grads.params,
-                Some(&mut s.dx0),
-                false,
-                &mut s.dextra,
-            );
-            let (g, kf, kl) = (d.globals, k * d.object_features, k * d.latent);
-            if extra > 0 {
-                for (a, b) in s.dx0[(g + kf) * n..].iter_mut().zip(&s.dextra) {
-                    *a += b;
+            Precision::F32 => {
+                s.params32.clear();
+                s.params32.extend(params.iter().map(|&v| v as f32));
+                s.dparams32.clear();
+                s.dparams32.resize(params.len(), 0.0);
+                let mut dparams = std::mem::take(&mut s.dparams32);
+                self.adjoint(
+                    &s.params32,
+                    batch,
+                    cotangent,
+                    &mut dparams,
+                    grads,
+                    &mut s.vjp32,
+                );
+                for (g, &d) in grads.params.iter_mut().zip(&dparams) {
+                    *g += f64::from(d);
                 }
+                s.dparams32 = dparams;
             }
-            kernel::transpose(g, n, &s.dx0[..g * n], n, &mut grads.globals[..n * g]);
-            kernel::transpose(
-                kf,
-                n,
-                &s.dx0[g * n..(g + kf) * n],
-                n,
-                &mut grads.objects[..n * kf],
-            );
-            kernel::transpose(
-                kl,
-                n,
-                &s.dx0[(g + kf) * n..in0 * n],
-                n,
-                &mut grads.latents[..n * kl],
-            );
         });
+    }
+}
+
+impl Mlp {
+    /// [`Network::vjp_batch`] in `T`: adds dL/dθ into `dparams` and writes the input
+    /// cotangents into `grads` (its `params` field is left alone).
+    fn adjoint<T: Real, F>(
+        &self,
+        params: &[T],
+        batch: &Batch,
+        mut cotangent: F,
+        dparams: &mut [T],
+        grads: &mut BatchGrads,
+        s: &mut AdjointScratch<T>,
+    ) where
+        F: FnMut(&[f64], &mut [f64]),
+    {
+        let d = self.io();
+        let (k, extra, in0) = self.shape();
+        let n = batch.len();
+        let o = d.outputs;
+        let layers = self.forward_tape(params, batch, &mut s.tape, &mut s.extra, true);
+        s.out.clear();
+        s.out.resize(n * o, 0.0);
+        kernel::transpose_convert(o, n, s.tape.output(&layers), n, &mut s.out);
+        s.dout.clear();
+        s.dout.resize(n * o, 0.0);
+        cotangent(&s.out, &mut s.dout);
+        s.g.resize(o * n, T::ZERO);
+        kernel::transpose_convert(n, o, &s.dout, o, &mut s.g);
+        s.dx0.resize(in0 * n, T::ZERO);
+        s.dextra.clear();
+        s.dextra.resize(extra * n, T::ZERO);
+        Stack {
+            layers: &layers,
+            extra_rows: extra,
+        }
+        .backward(
+            params,
+            &mut s.tape,
+            &s.g,
+            dparams,
+            Some(&mut s.dx0),
+            false,
+            &mut s.dextra,
+        );
+        let (g, kf, kl) = (d.globals, k * d.object_features, k * d.latent);
+        if extra > 0 {
+            for (a, &b) in s.dx0[(g + kf) * n..].iter_mut().zip(&s.dextra) {
+                *a += b;
+            }
+        }
+        kernel::transpose_convert(g, n, &s.dx0[..g * n], n, &mut grads.globals[..n * g]);
+        kernel::transpose_convert(
+            kf,
+            n,
+            &s.dx0[g * n..(g + kf) * n],
+            n,
+            &mut grads.objects[..n * kf],
+        );
+        kernel::transpose_convert(
+            kl,
+            n,
+            &s.dx0[(g + kf) * n..in0 * n],
+            n,
+            &mut grads.latents[..n * kl],
+        );
     }
 }

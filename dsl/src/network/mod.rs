@@ -466,23 +466,24 @@ pub fn check_io(network: &IoDims, model: &IoDims) -> Result<(), BindError> {
     Ok(())
 }
 
-/// The floating-point precision of a network's forward-only batched passes (predictions,
-/// likelihoods inside SMC, acquisition scores). Passes with gradients — training, VI, MALA,
-/// design refinement — always run in `f64`, so the adjoint stays exact.
+/// The floating-point precision of a network's batched passes. An [`Mlp`](mlp::Mlp) sets it
+/// separately for forward-only passes (predictions, likelihoods inside SMC, acquisition scores)
+/// and for passes with gradients (training, VI, MALA, design refinement); both default to
+/// `f64`, which keeps the adjoint exact.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Precision {
-    /// Every pass in `f64` (the default).
+    /// In `f64` (the default).
     #[default]
     F64,
-    /// Forward-only passes in `f32` — about twice the multiply–add rate — with inputs and
-    /// parameters rounded to `f32` (relative error ~1e-7 per value) and outputs returned as
-    /// `f64`.
+    /// In `f32` — about twice the multiply–add rate — with inputs and parameters rounded to
+    /// `f32` (relative error ~1e-7 per value); outputs and gradients are returned as `f64`.
     F32,
 }
 
 pub mod activation;
 pub mod architecture;
+mod blocked;
 pub mod dense;
 pub mod ensemble;
 pub mod fallback;

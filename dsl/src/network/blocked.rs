@@ -1,0 +1,611 @@
+//! Register-blocked products of small matrices, vectorised by [`pulp`] with run-time dispatch
+//! (AVX-512, AVX2+FMA, or scalar) and no packing.
+//!
+//! A training step multiplies matrices of a few dozen rows by a few hundred columns (a member's
+//! minibatch × latent samples). At that size copying the operands into panels, as a packing
+//! GEMM does, costs about as much as the product, so these kernels read the operands where they
+//! lie and keep every partial sum of a block in registers.
+
+use super::kernel::{Real, Strided};
+use pulp::{Arch, Simd, WithSimd};
+use std::ops::Range;
+
+/// Rows of `C` one register block of [`gemm`] holds.
+const ROWS: usize = 4;
+/// Vectors of columns per row of one block of [`gemm`]: 4 × 4 = 16 accumulators, enough
+/// independent chains to hide the FMA latency on two ports while leaving registers for the
+/// operands.
+const VECTORS: usize = 4;
+
+/// What [`gemm`] does with each element of `A·B (+ C)` before storing it: the elementwise pass
+/// that would otherwise follow the product, done while the block is still in registers.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Epilogue<'a, T> {
+    /// Store it.
+    Store,
+    /// Add `bias[i]` to row `i` (one rounded addition after the product), then apply ReLU
+    /// (`x > 0 ? x : 0`) when `relu`.
+    Bias { bias: &'a [T], relu: bool },
+    /// Zero element `(i, j)` of the first `rows` rows where `mask[i·n + j]` is not positive:
+    /// the adjoint of a ReLU whose output is `mask`. Later rows are stored as they are.
+    PositiveMask { mask: &'a [T], rows: usize },
+}
+
+impl<T: Real> Epilogue<'_, T> {
+    /// The epilogue of the vector at row `i`, columns `j..j + lanes`, of an `n`-column `C`.
+    #[inline(always)]
+    fn vector<S: Simd>(
+        &self,
+        simd: S,
+        n: usize,
+        i: usize,
+        j: usize,
+        v: T::Vector<S>,
+    ) -> T::Vector<S> {
+        match *self {
+            Epilogue::Store => v,
+            Epilogue::Bias { bias, relu } => {
+                let v = T::add_v(simd, v, T::splat(simd, bias[i]));
+                if relu {
+                    T::where_positive(simd, v, v)
+                } else {
+                    v
+                }
+            }
+            Epilogue::PositiveMask { mask, rows } if i < rows => {
+                let lanes = T::lanes::<S>();
+                let m = T::vectors::<S>(&mask[i * n + j..i * n + j + lanes]).0[0];
+                T::where_positive(simd, m, v)
+            }
+            Epilogue::PositiveMask { .. } => v,
+        }
+    }
+
+    /// The epilogue of element `(i, j)` of an `n`-column `C`.
+    #[inline(always)]
+    fn scalar(&self, n: usize, i: usize, j: usize, x: T) -> T {
+        let positive = |x: T, keep: T| if keep > T::ZERO { x } else { T::ZERO };
+        match *self {
+            Epilogue::Store => x,
+            Epilogue::Bias { bias, relu } => {
+                let x = x + bias[i];
+                if relu { positive(x, x) } else { x }
+            }
+            Epilogue::PositiveMask { mask, rows } if i < rows => positive(x, mask[i * n + j]),
+            Epilogue::PositiveMask { .. } => x,
+        }
+    }
+}
+
+/// `C = A·B` (or `C += A·B` when `accumulate`) for a strided `A` (`m × k`) and contiguous `B`
+/// (`k × n`) and `C` (`m × n`), each element passed through `epilogue` on its way to `C`.
+///
+/// Each element is accumulated over `p = 0, 1, …, k − 1` in order with fused multiply–adds
+/// (starting from `C` when accumulating), whatever the vector width, so every machine gets the
+/// same bits.
+pub(crate) fn gemm<T: Real>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided<'_, T>,
+    b: &[T],
+    c: &mut [T],
+    accumulate: bool,
+    epilogue: Epilogue<'_, T>,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let c = &mut c[..m * n];
+    match epilogue {
+        Epilogue::Store => {}
+        Epilogue::Bias { bias, .. } => assert!(bias.len() >= m, "blocked::gemm: bias < {m}"),
+        Epilogue::PositiveMask { mask, rows } => {
+            assert!(
+                mask.len() >= rows.min(m) * n,
+                "blocked::gemm: mask < {rows} rows"
+            )
+        }
+    }
+    if k == 0 {
+        if !accumulate {
+            c.fill(T::ZERO);
+        }
+        for i in 0..m {
+            for j in 0..n {
+                c[i * n + j] = epilogue.scalar(n, i, j, c[i * n + j]);
+            }
+        }
+        return;
+    }
+    let b = &b[..k * n];
+    assert!(
+        a.len() > (m - 1) * a.row_stride() + (k - 1) * a.col_stride(),
+        "blocked::gemm: A shorter than {m} × {k}"
+    );
+    Arch::new().dispatch(Product {
+        m,
+        n,
+        k,
+        a,
+        b,
+        c,
+        accumulate,
+        epilogue,
+    });
+}
+
+struct Product<'a, T> {
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided<'a, T>,
+    b: &'a [T],
+    c: &'a mut [T],
+    accumulate: bool,
+    epilogue: Epilogue<'a, T>,
+}
+
+impl<T: Real> WithSimd for Product<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        let Product {
+            m,
+            n,
+            k,
+            a,
+            b,
+            c,
+            accumulate,
+            epilogue,
+        } = self;
+        // Panels of columns outermost, so that a panel of B (k × one block) stays in L1 while
+        // every row block of C uses it.
+        let panel = VECTORS * T::lanes::<S>();
+        for c0 in (0..n).step_by(panel) {
+            let columns = c0..(c0 + panel).min(n);
+            for (block, c_rows) in c.chunks_mut(ROWS * n).enumerate() {
+                let i0 = block * ROWS;
+                let rows = RowBlock {
+                    i0,
+                    n,
+                    k,
+                    a,
+                    b,
+                    accumulate,
+                    epilogue,
+                };
+                let columns = columns.clone();
+                match m - i0 {
+                    1 => rows.run::<S, 1>(simd, columns, c_rows),
+                    2 => rows.run::<S, 2>(simd, columns, c_rows),
+                    3 => rows.run::<S, 3>(simd, columns, c_rows),
+                    _ => rows.run::<S, ROWS>(simd, columns, c_rows),
+                }
+            }
+        }
+    }
+}
+
+/// Rows `i0..i0 + M` of a [`Product`].
+struct RowBlock<'a, T> {
+    i0: usize,
+    n: usize,
+    k: usize,
+    a: Strided<'a, T>,
+    b: &'a [T],
+    accumulate: bool,
+    epilogue: Epilogue<'a, T>,
+}
+
+impl<T: Real> RowBlock<'_, T> {
+    /// Writes `columns` of the block's `M` rows of `C` into `c` (those rows).
+    #[inline(always)]
+    fn run<S: Simd, const M: usize>(&self, simd: S, columns: Range<usize>, c: &mut [T]) {
+        let RowBlock {
+            i0,
+            n,
+            k,
+            a,
+            b,
+            accumulate,
+            epilogue,
+        } = *self;
+        let lanes = T::lanes::<S>();
+        let zero = T::splat(simd, T::ZERO);
+        let (mut c0, end) = (columns.start, columns.end);
+        // Whole blocks of VECTORS vectors, then single vectors, then scalars.
+        while c0 + VECTORS * lanes <= end {
+            let mut acc = [[zero; VECTORS]; M];
+            if accumulate {
+                for (i, acc_i) in acc.iter_mut().enumerate() {
+                    let (v, _) = T::vectors::<S>(&c[i * n + c0..i * n + c0 + VECTORS * lanes]);
+                    // A fixed-size copy, so that the accumulators stay in registers.
+                    let v: &[T::Vector<S>; VECTORS] = v.try_into().expect("VECTORS vectors");
+                    *acc_i = *v;
+                }
+            }
+            for p in 0..k {
+                let (row, _) = T::vectors::<S>(&b[p * n + c0..p * n + c0 + VECTORS * lanes]);
+                let row: &[T::Vector<S>; VECTORS] = row.try_into().expect("VECTORS vectors");
+                for (i, acc_i) in acc.iter_mut().enumerate() {
+                    let w = T::splat(simd, a.at(i0 + i, p));
+                    for (v, &x) in acc_i.iter_mut().zip(row) {
+                        *v = T::fma(simd, w, x, *v);
+                    }
+                }
+            }
+            for (i, acc_i) in acc.iter().enumerate() {
+                let (v, _) = T::vectors_mut::<S>(&mut c[i * n + c0..i * n + c0 + VECTORS * lanes]);
+                let v: &mut [T::Vector<S>; VECTORS] = v.try_into().expect("VECTORS vectors");
+                *v = *acc_i;
+            }
+            // The epilogue re-reads the block from L1: applied to the accumulators, its code
+            // would keep LLVM from unrolling the stores, and they would live on the stack.
+            if !matches!(epilogue, Epilogue::Store) {
+                for i in 0..M {
+                    let row = &mut c[i * n + c0..i * n + c0 + VECTORS * lanes];
+                    for (q, v) in T::vectors_mut::<S>(row).0.iter_mut().enumerate() {
+                        *v = epilogue.vector(simd, n, i0 + i, c0 + q * lanes, *v);
+                    }
+                }
+            }
+            c0 += VECTORS * lanes;
+        }
+        while c0 + lanes <= end {
+            let mut acc = [zero; M];
+            if accumulate {
+                for (i, v) in acc.iter_mut().enumerate() {
+                    *v = T::vectors::<S>(&c[i * n + c0..i * n + c0 + lanes]).0[0];
+                }
+            }
+            for p in 0..k {
+                let x = T::vectors::<S>(&b[p * n + c0..p * n + c0 + lanes]).0[0];
+                for (i, v) in acc.iter_mut().enumerate() {
+                    *v = T::fma(simd, T::splat(simd, a.at(i0 + i, p)), x, *v);
+                }
+            }
+            for (i, &v) in acc.iter().enumerate() {
+                T::vectors_mut::<S>(&mut c[i * n + c0..i * n + c0 + lanes]).0[0] = v;
+            }
+            if !matches!(epilogue, Epilogue::Store) {
+                for i in 0..M {
+                    let v = &mut T::vectors_mut::<S>(&mut c[i * n + c0..i * n + c0 + lanes]).0[0];
+                    *v = epilogue.vector(simd, n, i0 + i, c0, *v);
+                }
+            }
+            c0 += lanes;
+        }
+        for col in c0..end {
+            for i in 0..M {
+                let mut s = if accumulate { c[i * n + col] } else { T::ZERO };
+                for p in 0..k {
+                    s = a.at(i0 + i, p).mul_add(b[p * n + col], s);
+                }
+                c[i * n + col] = epilogue.scalar(n, i0 + i, col, s);
+            }
+        }
+    }
+}
+
+/// `C += A·Bᵀ` with `A` `m × k`, `B` `n × k` (both contiguous) and `C` `m × n` with row stride
+/// `ldc`: dot products over `k` (the batch, in the weight gradient `dW += dZ·Xᵀ`), 4 × 4 at a
+/// time, one vector accumulator each.
+///
+/// Lane `l` sums the terms `p ≡ l` (mod lanes) in order and the lanes are then added in the
+/// instruction set's fixed order, so results are deterministic on a machine but may differ in
+/// rounding between vector widths.
+pub(crate) fn gemm_abt<T: Real>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    b: &[T],
+    c: &mut [T],
+    ldc: usize,
+) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    assert!(ldc >= n, "row stride {ldc} < n {n}");
+    Arch::new().dispatch(Dots {
+        m,
+        n,
+        k,
+        a: &a[..m * k],
+        b: &b[..n * k],
+        c: &mut c[..(m - 1) * ldc + n],
+        ldc,
+    });
+}
+
+struct Dots<'a, T> {
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &'a [T],
+    b: &'a [T],
+    c: &'a mut [T],
+    ldc: usize,
+}
+
+impl<T: Real> WithSimd for Dots<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        let Dots {
+            m,
+            n,
+            k,
+            a,
+            b,
+            c,
+            ldc,
+        } = self;
+        let lanes = T::lanes::<S>();
+        let whole = k / lanes;
+        let zero = T::splat(simd, T::ZERO);
+        for i0 in (0..m).step_by(4) {
+            // A partial block repeats its last row or column and stores only the valid ones.
+            let ri: [usize; 4] = std::array::from_fn(|i| (i0 + i).min(m - 1));
+            let av: [&[T::Vector<S>]; 4] =
+                std::array::from_fn(|i| T::vectors::<S>(&a[ri[i] * k..ri[i] * k + k]).0);
+            for j0 in (0..n).step_by(4) {
+                let rj: [usize; 4] = std::array::from_fn(|j| (j0 + j).min(n - 1));
+                let bv: [&[T::Vector<S>]; 4] =
+                    std::array::from_fn(|j| T::vectors::<S>(&b[rj[j] * k..rj[j] * k + k]).0);
+                let mut acc = [[zero; 4]; 4];
+                for q in 0..whole {
+                    let x: [T::Vector<S>; 4] = std::array::from_fn(|i| av[i][q]);
+                    let y: [T::Vector<S>; 4] = std::array::from_fn(|j| bv[j][q]);
+                    for (acc_i, &xi) in acc.iter_mut().zip(&x) {
+                        for (v, &yj) in acc_i.iter_mut().zip(&y) {
+                            *v = T::fma(simd, xi, yj, *v);
+                        }
+                    }
+                }
+                // Reduced with static indices, so that `acc` stays in registers.
+                let mut sums = [[T::ZERO; 4]; 4];
+                for i in 0..4 {
+                    for j in 0..4 {
+                        sums[i][j] = T::lane_sum(simd, acc[i][j]);
+                    }
+                }
+                for i in 0..(m - i0).min(4) {
+                    for j in 0..(n - j0).min(4) {
+                        let mut s = sums[i][j];
+                        for p in whole * lanes..k {
+                            s = a[ri[i] * k + p].mul_add(b[rj[j] * k + p], s);
+                        }
+                        c[(i0 + i) * ldc + j0 + j] += s;
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+
+    fn rand_vec(rng: &mut rand::rngs::ChaCha8Rng, len: usize) -> Vec<f64> {
+        (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
+    }
+
+    /// `A·B` for `A` read through (row, column) strides.
+    fn naive(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f64],
+        (rs, cs): (usize, usize),
+        b: &[f64],
+    ) -> Vec<f64> {
+        let mut c = vec![0.0; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                for p in 0..k {
+                    c[i * n + j] += a[i * rs + p * cs] * b[p * n + j];
+                }
+            }
+        }
+        c
+    }
+
+    fn to_f32(v: &[f64]) -> Vec<f32> {
+        v.iter().map(|&x| x as f32).collect()
+    }
+
+    /// Every path of the kernel (whole blocks, single vectors, scalar columns, 1–4 rows),
+    /// plain and transposed `A`, accumulating or not, in both precisions.
+    #[test]
+    fn gemm_matches_naive() {
+        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(11);
+        for &(m, n, k) in &[
+            (1, 1, 1),
+            (64, 160, 18),
+            (18, 160, 64),
+            (2, 160, 66),
+            (5, 77, 3),
+            (7, 9, 5),
+            (3, 129, 17),
+            (6, 40, 0),
+        ] {
+            for transposed in [false, true] {
+                let (rs, cs) = if transposed { (1, m) } else { (k + 1, 1) };
+                let a = rand_vec(&mut rng, m.max(1) * (k + 1));
+                let b = rand_vec(&mut rng, k * n);
+                let want = naive(m, n, k, &a, (rs, cs), &b);
+                let c0 = rand_vec(&mut rng, m * n);
+                for accumulate in [false, true] {
+                    let mut c = c0.clone();
+                    gemm(
+                        m,
+                        n,
+                        k,
+                        Strided::with_strides(&a, rs, cs),
+                        &b,
+                        &mut c,
+                        accumulate,
+                        Epilogue::Store,
+                    );
+                    let mut c32 = to_f32(&c0);
+                    let a32 = to_f32(&a);
+                    let a32 = Strided::with_strides(&a32, rs, cs);
+                    gemm(
+                        m,
+                        n,
+                        k,
+                        a32,
+                        &to_f32(&b),
+                        &mut c32,
+                        accumulate,
+                        Epilogue::Store,
+                    );
+                    for i in 0..m * n {
+                        let w = want[i] + if accumulate { c0[i] } else { 0.0 };
+                        // ≤ 66 products of numbers in [-1, 1]: f64 rounding ≪ 1e-12; f32
+                        // inputs and sums, 67 terms × 6e-8 relative each < 1e-5.
+                        assert!((c[i] - w).abs() < 1e-12, "{m}×{n}×{k} at {i}");
+                        assert!(
+                            (f64::from(c32[i]) - w).abs() < 1e-5,
+                            "f32 {m}×{n}×{k} at {i}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// Sums are in order `p = 0, 1, …` with one rounding per term, whatever the column's path.
+    #[test]
+    fn gemm_sums_in_order_with_fused_multiply_adds() {
+        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(12);
+        let (m, n, k) = (3, 70, 9);
+        let a = rand_vec(&mut rng, m * k);
+        let b = rand_vec(&mut rng, k * n);
+        let mut c = vec![0.0; m * n];
+        gemm(
+            m,
+            n,
+            k,
+            Strided::rows(&a, k),
+            &b,
+            &mut c,
+            false,
+            Epilogue::Store,
+        );
+        for i in 0..m {
+            for j in 0..n {
+                let want = (0..k).fold(0.0, |s, p| a[i * k + p].mul_add(b[p * n + j], s));
+                assert_eq!(c[i * n + j].to_bits(), want.to_bits());
+            }
+        }
+    }
+
+    /// The epilogues equal the elementwise pass after a plain product, bit for bit, on every
+    /// path of the kernel (whole blocks, single vectors, scalar columns), in both precisions.
+    #[test]
+    fn epilogues_equal_the_separate_pass() {
+        fn check<T: Real>(to: impl Fn(f64) -> T) {
+            let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(14);
+            let (m, n, k) = (7, 150, 5);
+            let conv = |v: Vec<f64>| v.into_iter().map(&to).collect::<Vec<T>>();
+            let a = conv(rand_vec(&mut rng, m * k));
+            let b = conv(rand_vec(&mut rng, k * n));
+            let bias = conv(rand_vec(&mut rng, m));
+            let mask = conv(rand_vec(&mut rng, m * n));
+            let a = Strided::rows(&a, k);
+            let mut plain = vec![T::ZERO; m * n];
+            gemm(m, n, k, a, &b, &mut plain, false, Epilogue::Store);
+            for relu in [false, true] {
+                let mut c = vec![T::ZERO; m * n];
+                gemm(
+                    m,
+                    n,
+                    k,
+                    a,
+                    &b,
+                    &mut c,
+                    false,
+                    Epilogue::Bias { bias: &bias, relu },
+                );
+                for i in 0..m * n {
+                    let pre = plain[i] + bias[i / n];
+                    let want = if relu && !(pre > T::ZERO) {
+                        T::ZERO
+                    } else {
+                        pre
+                    };
+                    assert_eq!(
+                        c[i].to_f64().to_bits(),
+                        want.to_f64().to_bits(),
+                        "bias {relu}"
+                    );
+                }
+            }
+            let rows = 5;
+            let mut c = vec![T::ZERO; m * n];
+            gemm(
+                m,
+                n,
+                k,
+                a,
+                &b,
+                &mut c,
+                false,
+                Epilogue::PositiveMask { mask: &mask, rows },
+            );
+            for i in 0..m * n {
+                let keep = i / n >= rows || mask[i] > T::ZERO;
+                let want = if keep { plain[i] } else { T::ZERO };
+                assert_eq!(
+                    c[i].to_f64().to_bits(),
+                    want.to_f64().to_bits(),
+                    "mask at {i}"
+                );
+            }
+        }
+        check(|x| x);
+        check(|x| x as f32);
+    }
+
+    #[test]
+    fn gemm_abt_matches_naive() {
+        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(13);
+        for &(m, n, k) in &[
+            (1, 1, 1),
+            (64, 18, 160),
+            (2, 66, 160),
+            (5, 3, 13),
+            (7, 5, 161),
+        ] {
+            let ldc = n + 1;
+            let a = rand_vec(&mut rng, m * k);
+            let b = rand_vec(&mut rng, n * k);
+            let c0 = rand_vec(&mut rng, m * ldc);
+            let mut c = c0.clone();
+            gemm_abt(m, n, k, &a, &b, &mut c, ldc);
+            let mut c32 = to_f32(&c0);
+            gemm_abt(m, n, k, &to_f32(&a), &to_f32(&b), &mut c32, ldc);
+            for i in 0..m {
+                for j in 0..n {
+                    let want: f64 = (0..k).map(|p| a[i * k + p] * b[j * k + p]).sum();
+                    let got = c[i * ldc + j] - c0[i * ldc + j];
+                    // ≤ 161 terms of magnitude ≤ 1: f64 differences in summation order
+                    // ≪ 1e-12; f32 inputs and sums, 162 terms × 6e-8 relative each < 1e-4.
+                    assert!((got - want).abs() < 1e-12, "{m}×{n}×{k}");
+                    let got32 = f64::from(c32[i * ldc + j]) - f64::from(c0[i * ldc + j] as f32);
+                    assert!((got32 - want).abs() < 1e-4, "f32 {m}×{n}×{k}");
+                }
+                // The padding column is untouched.
+                assert_eq!(c[i * ldc + n], c0[i * ldc + n]);
+            }
+        }
+    }
+}
