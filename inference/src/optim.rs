@@ -273,9 +273,11 @@ impl Optimizer for Adam {
         let t = state.t as f64;
         let bc1 = 1.0 - self.beta1.powf(t);
         let bc2 = 1.0 - self.beta2.powf(t);
+        // lr·(m/bc1)/(√(v/bc2) + eps) as (lr/bc1)·m/(√v/√bc2 + eps), PyTorch's arrangement:
+        // one division per parameter instead of three (divisions dominate the update).
         adam_update(
-            (self.lr, self.beta1, self.beta2, self.eps),
-            (bc1, bc2),
+            (self.lr / bc1, self.beta1, self.beta2, self.eps),
+            bc2.sqrt().recip(),
             params,
             grad,
             (&mut state.m, &mut state.v),
@@ -287,8 +289,8 @@ impl Optimizer for Adam {
 /// vectorise eight lanes wide under AVX-512) and picked at run time.
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 fn adam_update(
-    (lr, b1, b2, eps): (f64, f64, f64, f64),
-    (bc1, bc2): (f64, f64),
+    (step_size, b1, b2, eps): (f64, f64, f64, f64),
+    inv_sqrt_bc2: f64,
     params: &mut [f64],
     grad: &[f64],
     (m, v): (&mut [f64], &mut [f64]),
@@ -296,9 +298,7 @@ fn adam_update(
     for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(m).zip(v) {
         *m = b1 * *m + (1.0 - b1) * g;
         *v = b2 * *v + (1.0 - b2) * g * g;
-        let m_hat = *m / bc1;
-        let v_hat = *v / bc2;
-        *p -= lr * m_hat / (v_hat.sqrt() + eps);
+        *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
     }
 }
 

@@ -589,28 +589,27 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         let d = self.model.latent_dim();
         let prior = self.model.prior();
         let mut kl = 0.0;
+        let (mut mean, mut log_std): (Vec<Dual64>, Vec<Dual64>) = (Vec::new(), Vec::new());
         for k in (0..self.n_objects).filter(|&k| self.trainable[k]) {
             let r = k * d..(k + 1) * d;
-            let mean: Vec<Dual64> = state.q_mean[r.clone()]
-                .iter()
-                .map(|&x| Dual64::from(x))
-                .collect();
-            let log_std: Vec<Dual64> = state.q_log_std[r.clone()]
-                .iter()
-                .map(|&x| Dual64::from(x))
-                .collect();
+            mean.clear();
+            mean.extend(state.q_mean[r.clone()].iter().map(|&x| Dual64::from(x)));
+            log_std.clear();
+            log_std.extend(state.q_log_std[r].iter().map(|&x| Dual64::from(x)));
             // 2d forward passes of a d-term sum: negligible next to the network.
             for j in 0..2 * d {
-                let (mut mu, mut ls) = (mean.clone(), log_std.clone());
-                if j < d {
-                    mu[j].eps = 1.0;
+                let seed = if j < d {
+                    &mut mean[j]
                 } else {
-                    ls[j - d].eps = 1.0;
-                }
-                let v = kl_diag_normal(&mu, &ls, prior);
+                    &mut log_std[j - d]
+                };
+                seed.eps = 1.0;
+                let v = kl_diag_normal(&mean, &log_std, prior);
                 if j < d {
+                    mean[j].eps = 0.0;
                     d_mean[k * d + j] += v.eps;
                 } else {
+                    log_std[j - d].eps = 0.0;
                     d_log_std[k * d + j - d] += v.eps;
                 }
                 if j == 0 {

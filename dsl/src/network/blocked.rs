@@ -29,6 +29,14 @@ pub(crate) enum Epilogue<'a, T> {
     /// Zero element `(i, j)` of the first `rows` rows where `mask[i·n + j]` is not positive:
     /// the adjoint of a ReLU whose output is `mask`. Later rows are stored as they are.
     PositiveMask { mask: &'a [T], rows: usize },
+    /// Add `context[i·stride] + latent[i·n + j]` to element `(i, j)` (the context and latent
+    /// terms of a latent-grid layer, summed first), then apply ReLU when `relu`.
+    Grid {
+        context: &'a [T],
+        stride: usize,
+        latent: &'a [T],
+        relu: bool,
+    },
 }
 
 impl<T: Real> Epilogue<'_, T> {
@@ -58,6 +66,22 @@ impl<T: Real> Epilogue<'_, T> {
                 T::where_positive(simd, m, v)
             }
             Epilogue::PositiveMask { .. } => v,
+            Epilogue::Grid {
+                context,
+                stride,
+                latent,
+                relu,
+            } => {
+                let lanes = T::lanes::<S>();
+                let d = T::vectors::<S>(&latent[i * n + j..i * n + j + lanes]).0[0];
+                let terms = T::add_v(simd, T::splat(simd, context[i * stride]), d);
+                let v = T::add_v(simd, v, terms);
+                if relu {
+                    T::where_positive(simd, v, v)
+                } else {
+                    v
+                }
+            }
         }
     }
 
@@ -73,6 +97,15 @@ impl<T: Real> Epilogue<'_, T> {
             }
             Epilogue::PositiveMask { mask, rows } if i < rows => positive(x, mask[i * n + j]),
             Epilogue::PositiveMask { .. } => x,
+            Epilogue::Grid {
+                context,
+                stride,
+                latent,
+                relu,
+            } => {
+                let x = x + (context[i * stride] + latent[i * n + j]);
+                if relu { positive(x, x) } else { x }
+            }
         }
     }
 }
@@ -106,6 +139,15 @@ pub(crate) fn gemm<T: Real>(
                 "blocked::gemm: mask < {rows} rows"
             )
         }
+        Epilogue::Grid {
+            context,
+            stride,
+            latent,
+            ..
+        } => assert!(
+            context.len() > (m - 1) * stride && latent.len() >= m * n,
+            "blocked::gemm: grid terms short of {m} × {n}"
+        ),
     }
     if k == 0 {
         if !accumulate {
@@ -278,13 +320,29 @@ impl<T: Real> RowBlock<'_, T> {
             }
             c0 += lanes;
         }
-        for col in c0..end {
-            for i in 0..M {
-                let mut s = if accumulate { c[i * n + col] } else { T::ZERO };
-                for p in 0..k {
-                    s = a.at(i0 + i, p).mul_add(b[p * n + col], s);
+        // The last columns in partial vectors (the lanes past `end` are zero and not stored).
+        if c0 < end {
+            let mut acc = [zero; M];
+            if accumulate {
+                for (i, v) in acc.iter_mut().enumerate() {
+                    *v = T::load_partial(simd, &c[i * n + c0..i * n + end]);
                 }
-                c[i * n + col] = epilogue.scalar(n, i0 + i, col, s);
+            }
+            for p in 0..k {
+                let x = T::load_partial(simd, &b[p * n + c0..p * n + end]);
+                for (i, v) in acc.iter_mut().enumerate() {
+                    *v = T::fma(simd, T::splat(simd, a.at(i0 + i, p)), x, *v);
+                }
+            }
+            for (i, &v) in acc.iter().enumerate() {
+                T::store_partial(simd, &mut c[i * n + c0..i * n + end], v);
+            }
+            if !matches!(epilogue, Epilogue::Store) {
+                for i in 0..M {
+                    for col in c0..end {
+                        c[i * n + col] = epilogue.scalar(n, i0 + i, col, c[i * n + col]);
+                    }
+                }
             }
         }
     }
@@ -509,7 +567,7 @@ mod tests {
     }
 
     /// The epilogues equal the elementwise pass after a plain product, bit for bit, on every
-    /// path of the kernel (whole blocks, single vectors, scalar columns), in both precisions.
+    /// path of the kernel (whole blocks, single vectors, partial vectors), in both precisions.
     #[test]
     fn epilogues_equal_the_separate_pass() {
         fn check<T: Real>(to: impl Fn(f64) -> T) {
@@ -523,53 +581,46 @@ mod tests {
             let a = Strided::rows(&a, k);
             let mut plain = vec![T::ZERO; m * n];
             gemm(m, n, k, a, &b, &mut plain, false, Epilogue::Store);
-            for relu in [false, true] {
-                let mut c = vec![T::ZERO; m * n];
-                gemm(
-                    m,
-                    n,
-                    k,
-                    a,
-                    &b,
-                    &mut c,
-                    false,
-                    Epilogue::Bias { bias: &bias, relu },
-                );
-                for i in 0..m * n {
-                    let pre = plain[i] + bias[i / n];
-                    let want = if relu && !(pre > T::ZERO) {
-                        T::ZERO
-                    } else {
-                        pre
-                    };
+            let relu_if = |relu: bool, pre: T| {
+                if relu && !(pre > T::ZERO) {
+                    T::ZERO
+                } else {
+                    pre
+                }
+            };
+            let same = |got: &[T], want: &dyn Fn(usize) -> T, what: &str| {
+                for (i, g) in got.iter().enumerate() {
                     assert_eq!(
-                        c[i].to_f64().to_bits(),
-                        want.to_f64().to_bits(),
-                        "bias {relu}"
+                        g.to_f64().to_bits(),
+                        want(i).to_f64().to_bits(),
+                        "{what} at {i}"
                     );
                 }
+            };
+            for relu in [false, true] {
+                let mut c = vec![T::ZERO; m * n];
+                let epilogue = Epilogue::Bias { bias: &bias, relu };
+                gemm(m, n, k, a, &b, &mut c, false, epilogue);
+                same(&c, &|i| relu_if(relu, plain[i] + bias[i / n]), "bias");
+                let context = conv(rand_vec(&mut rng, 3 * m));
+                let latent = conv(rand_vec(&mut rng, m * n));
+                let grid = Epilogue::Grid {
+                    context: &context[1..],
+                    stride: 3,
+                    latent: &latent,
+                    relu,
+                };
+                gemm(m, n, k, a, &b, &mut c, false, grid);
+                let want =
+                    |i: usize| relu_if(relu, plain[i] + (context[1 + 3 * (i / n)] + latent[i]));
+                same(&c, &want, "grid");
             }
             let rows = 5;
             let mut c = vec![T::ZERO; m * n];
-            gemm(
-                m,
-                n,
-                k,
-                a,
-                &b,
-                &mut c,
-                false,
-                Epilogue::PositiveMask { mask: &mask, rows },
-            );
-            for i in 0..m * n {
-                let keep = i / n >= rows || mask[i] > T::ZERO;
-                let want = if keep { plain[i] } else { T::ZERO };
-                assert_eq!(
-                    c[i].to_f64().to_bits(),
-                    want.to_f64().to_bits(),
-                    "mask at {i}"
-                );
-            }
+            let epilogue = Epilogue::PositiveMask { mask: &mask, rows };
+            gemm(m, n, k, a, &b, &mut c, false, epilogue);
+            let keep = |i: usize| i / n >= rows || mask[i] > T::ZERO;
+            same(&c, &|i| if keep(i) { plain[i] } else { T::ZERO }, "mask");
         }
         check(|x| x);
         check(|x| x as f32);

@@ -69,6 +69,10 @@ pub(crate) trait Real:
     ) -> Self::Vector<S>;
     /// The sum of the lanes (in `S`'s fixed order).
     fn lane_sum<S: Simd>(simd: S, v: Self::Vector<S>) -> Self;
+    /// The first `x.len()` (fewer than `lanes`) lanes loaded from `x`, the rest 0.
+    fn load_partial<S: Simd>(simd: S, x: &[Self]) -> Self::Vector<S>;
+    /// The first `x.len()` (fewer than `lanes`) lanes of `v` stored into `x`.
+    fn store_partial<S: Simd>(simd: S, x: &mut [Self], v: Self::Vector<S>);
     /// The whole vectors at the front of `x` and the remaining elements.
     fn vectors<S: Simd>(x: &[Self]) -> (&[Self::Vector<S>], &[Self]);
     /// [`vectors`](Real::vectors) of a mutable slice.
@@ -78,7 +82,8 @@ pub(crate) trait Real:
 /// `Real` for a float type, with the names of pulp's vector operations on it.
 macro_rules! impl_real {
     ($t:ty, $v:ident, $lanes:ident, $splat:ident, $fma:ident, $add:ident,
-     $greater:ident, $select:ident, $sum:ident, $split:ident, $split_mut:ident) => {
+     $greater:ident, $select:ident, $sum:ident, $split:ident, $split_mut:ident,
+     $load_partial:ident, $store_partial:ident) => {
         impl Real for $t {
             const ZERO: $t = 0.0;
             const ONE: $t = 1.0;
@@ -107,6 +112,14 @@ macro_rules! impl_real {
             #[inline(always)]
             fn lane_sum<S: Simd>(simd: S, v: S::$v) -> $t {
                 simd.$sum(v)
+            }
+            #[inline(always)]
+            fn load_partial<S: Simd>(simd: S, x: &[$t]) -> S::$v {
+                simd.$load_partial(x)
+            }
+            #[inline(always)]
+            fn store_partial<S: Simd>(simd: S, x: &mut [$t], v: S::$v) {
+                simd.$store_partial(x, v)
             }
             #[inline(always)]
             fn vectors<S: Simd>(x: &[$t]) -> (&[S::$v], &[$t]) {
@@ -140,7 +153,9 @@ impl_real!(
     select_f64s,
     reduce_sum_f64s,
     as_simd_f64s,
-    as_mut_simd_f64s
+    as_mut_simd_f64s,
+    partial_load_f64s,
+    partial_store_f64s
 );
 impl_real!(
     f32,
@@ -153,7 +168,9 @@ impl_real!(
     select_f32s,
     reduce_sum_f32s,
     as_simd_f32s,
-    as_mut_simd_f32s
+    as_mut_simd_f32s,
+    partial_load_f32s,
+    partial_store_f32s
 );
 
 /// A matrix operand read through (row, column) strides: element `(i, p)` is `data[i·rs + p·cs]`.
@@ -384,25 +401,38 @@ pub(crate) fn activate_with_derivative<T: Real>(act: Activation, y: &mut [T], d:
     }
 }
 
-/// `out[r] += Σ_c z[r][c]` for a `out.len() × n` matrix `z` — the bias gradient.
+/// `out[r] += Σ_c z[r][c]` for a `out.len() × n` matrix `z` — the bias gradient. Each row is
+/// summed in vector lanes (lane `l` takes the columns `c ≡ l`), the lanes in a fixed order,
+/// then the leftover columns in order.
 pub(crate) fn add_row_sums<T: Real>(z: &[T], n: usize, out: &mut [T]) {
+    struct RowSums<'a, T> {
+        z: &'a [T],
+        n: usize,
+        out: &'a mut [T],
+    }
+    impl<T: Real> pulp::WithSimd for RowSums<'_, T> {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: Simd>(self, simd: S) {
+            let RowSums { z, n, out } = self;
+            for (row, o) in z.chunks_exact(n).zip(out.iter_mut()) {
+                let (vectors, rest) = T::vectors::<S>(row);
+                let mut acc = T::splat(simd, T::ZERO);
+                for &v in vectors {
+                    acc = T::add_v(simd, acc, v);
+                }
+                let mut s = T::lane_sum(simd, acc);
+                for &v in rest {
+                    s += v;
+                }
+                *o += s;
+            }
+        }
+    }
     if n == 0 {
         return;
     }
-    for (row, o) in z.chunks_exact(n).zip(out.iter_mut()) {
-        let mut acc = [T::ZERO; 4];
-        let mut chunks = row.chunks_exact(4);
-        for ch in &mut chunks {
-            for l in 0..4 {
-                acc[l] += ch[l];
-            }
-        }
-        let mut s = (acc[0] + acc[2]) + (acc[1] + acc[3]);
-        for &v in chunks.remainder() {
-            s += v;
-        }
-        *o += s;
-    }
+    pulp::Arch::new().dispatch(RowSums { z, n, out });
 }
 
 #[cfg(test)]

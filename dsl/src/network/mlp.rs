@@ -2,6 +2,7 @@
 //! before every layer (the throwing network).
 
 use super::activation::Activation;
+use super::blocked::{self, Epilogue};
 use super::dense::{Dense, Layer, Stack, Tape};
 use super::kernel::{self, Real};
 use super::{
@@ -235,10 +236,6 @@ struct GridScratch<T> {
     next: Vec<T>,
 }
 
-/// Pairs one chunk of a latent-grid pass covers at most (unless one context has more latents):
-/// a 64-wide `f32` layer over them takes 512 KiB, so both ping-pong buffers stay in L2.
-const GRID_CHUNK_PAIRS: usize = 2048;
-
 thread_local! {
     static SCRATCH: Cell<Scratch> = Cell::new(Scratch::default());
 }
@@ -430,51 +427,55 @@ impl Mlp {
                 }
             }
         }
-        // The per-pair part, a chunk of contexts at a time so that the layers' activations stay
-        // in cache between the product and the terms.
+        // The per-pair part one context at a time, so that a layer's activations stay in cache
+        // and its terms are added as the product stores them.
         let o = io.outputs;
-        let chunk = (GRID_CHUNK_PAIRS / n_z.max(1)).max(1);
-        for t0 in (0..n_t).step_by(chunk) {
-            let t1 = (t0 + chunk).min(n_t);
-            let pairs = (t1 - t0) * n_z;
+        for (t, &block) in latent_of.iter().enumerate() {
             for (l, (layer, terms)) in layers.iter().zip(&s.terms).enumerate() {
                 let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
                 let w = layer
                     .dense
                     .weights(&params[layer.offset..layer.offset + layer.dense.n_params()]);
-                // Every entry is written below (by the product with the previous hidden layer,
-                // which later layers read through their first `inputs − extra` columns, or
-                // zeroed for the first layer).
-                if s.next.len() < m * pairs {
-                    s.next.resize(m * pairs, T::ZERO);
+                if s.next.len() < m * n_z {
+                    s.next.resize(m * n_z, T::ZERO);
                 }
-                let next = &mut s.next[..m * pairs];
+                let next = &mut s.next[..m * n_z];
+                let relu = layer.act == super::Activation::Relu;
+                let latent = &terms.latent[block * m * n_z..(block + 1) * m * n_z];
                 if l == 0 {
                     next.fill(T::ZERO);
+                    kernel::add_grid_terms(
+                        (m, 1, n_z),
+                        next,
+                        (&terms.context, n_t, t),
+                        latent,
+                        &[0],
+                        relu,
+                    );
                 } else {
+                    // Later layers read the previous hidden layer through their first
+                    // `inputs − extra` columns.
+                    let epilogue = Epilogue::Grid {
+                        context: &terms.context[t..],
+                        stride: n_t,
+                        latent,
+                        relu,
+                    };
+                    let w = kernel::Strided::rows(w, inputs);
                     let hidden_width = inputs - extra;
-                    kernel::gemm(m, pairs, hidden_width, w, inputs, &s.hidden, next, false);
+                    blocked::gemm(m, n_z, hidden_width, w, &s.hidden, next, false, epilogue);
                 }
-                let relu = layer.act == super::Activation::Relu;
-                kernel::add_grid_terms(
-                    (m, t1 - t0, n_z),
-                    next,
-                    (&terms.context, n_t, t0),
-                    &terms.latent,
-                    &latent_of[t0..t1],
-                    relu,
-                );
                 if !relu {
                     kernel::activate(layer.act, next);
                 }
                 std::mem::swap(&mut s.hidden, &mut s.next);
             }
-            let rows = t0 * n_z..t1 * n_z;
+            let rows = t * n_z..(t + 1) * n_z;
             kernel::transpose_convert(
                 o,
-                pairs,
+                n_z,
                 &s.hidden,
-                pairs,
+                n_z,
                 &mut out[rows.start * o..rows.end * o],
             );
         }
