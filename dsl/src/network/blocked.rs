@@ -243,6 +243,57 @@ struct RowBlock<'a, T> {
 }
 
 impl<T: Real> RowBlock<'_, T> {
+    /// Columns `c0..c0 + NV·lanes` of the block's `M` rows of `C` into `c` (those rows).
+    #[inline(always)]
+    fn vectors<S: Simd, const M: usize, const NV: usize>(&self, simd: S, c0: usize, c: &mut [T]) {
+        let RowBlock {
+            i0,
+            n,
+            k,
+            a,
+            b,
+            accumulate,
+            epilogue,
+        } = *self;
+        let width = NV * T::lanes::<S>();
+        let zero = T::splat(simd, T::ZERO);
+        let mut acc = [[zero; NV]; M];
+        if accumulate {
+            for (i, acc_i) in acc.iter_mut().enumerate() {
+                let (v, _) = T::vectors::<S>(&c[i * n + c0..i * n + c0 + width]);
+                // A fixed-size copy, so that the accumulators stay in registers.
+                let v: &[T::Vector<S>; NV] = v.try_into().expect("NV vectors");
+                *acc_i = *v;
+            }
+        }
+        for p in 0..k {
+            let (row, _) = T::vectors::<S>(&b[p * n + c0..p * n + c0 + width]);
+            let row: &[T::Vector<S>; NV] = row.try_into().expect("NV vectors");
+            for (i, acc_i) in acc.iter_mut().enumerate() {
+                let w = T::splat(simd, a.at(i0 + i, p));
+                for (v, &x) in acc_i.iter_mut().zip(row) {
+                    *v = T::fma(simd, w, x, *v);
+                }
+            }
+        }
+        for (i, acc_i) in acc.iter().enumerate() {
+            let (v, _) = T::vectors_mut::<S>(&mut c[i * n + c0..i * n + c0 + width]);
+            let v: &mut [T::Vector<S>; NV] = v.try_into().expect("NV vectors");
+            *v = *acc_i;
+        }
+        // The epilogue re-reads the block from L1: applied to the accumulators, its code would
+        // keep LLVM from unrolling the stores, and they would live on the stack.
+        if !matches!(epilogue, Epilogue::Store) {
+            let lanes = T::lanes::<S>();
+            for i in 0..M {
+                let row = &mut c[i * n + c0..i * n + c0 + width];
+                for (q, v) in T::vectors_mut::<S>(row).0.iter_mut().enumerate() {
+                    *v = epilogue.vector(simd, n, i0 + i, c0 + q * lanes, *v);
+                }
+            }
+        }
+    }
+
     /// Writes `columns` of the block's `M` rows of `C` into `c` (those rows).
     #[inline(always)]
     fn run<S: Simd, const M: usize>(&self, simd: S, columns: Range<usize>, c: &mut [T]) {
@@ -258,66 +309,18 @@ impl<T: Real> RowBlock<'_, T> {
         let lanes = T::lanes::<S>();
         let zero = T::splat(simd, T::ZERO);
         let (mut c0, end) = (columns.start, columns.end);
-        // Whole blocks of VECTORS vectors, then single vectors, then scalars.
+        // Blocks of four vectors, then of two and one (so that a narrow remainder still keeps
+        // several multiply–add chains going), then a partial vector.
         while c0 + VECTORS * lanes <= end {
-            let mut acc = [[zero; VECTORS]; M];
-            if accumulate {
-                for (i, acc_i) in acc.iter_mut().enumerate() {
-                    let (v, _) = T::vectors::<S>(&c[i * n + c0..i * n + c0 + VECTORS * lanes]);
-                    // A fixed-size copy, so that the accumulators stay in registers.
-                    let v: &[T::Vector<S>; VECTORS] = v.try_into().expect("VECTORS vectors");
-                    *acc_i = *v;
-                }
-            }
-            for p in 0..k {
-                let (row, _) = T::vectors::<S>(&b[p * n + c0..p * n + c0 + VECTORS * lanes]);
-                let row: &[T::Vector<S>; VECTORS] = row.try_into().expect("VECTORS vectors");
-                for (i, acc_i) in acc.iter_mut().enumerate() {
-                    let w = T::splat(simd, a.at(i0 + i, p));
-                    for (v, &x) in acc_i.iter_mut().zip(row) {
-                        *v = T::fma(simd, w, x, *v);
-                    }
-                }
-            }
-            for (i, acc_i) in acc.iter().enumerate() {
-                let (v, _) = T::vectors_mut::<S>(&mut c[i * n + c0..i * n + c0 + VECTORS * lanes]);
-                let v: &mut [T::Vector<S>; VECTORS] = v.try_into().expect("VECTORS vectors");
-                *v = *acc_i;
-            }
-            // The epilogue re-reads the block from L1: applied to the accumulators, its code
-            // would keep LLVM from unrolling the stores, and they would live on the stack.
-            if !matches!(epilogue, Epilogue::Store) {
-                for i in 0..M {
-                    let row = &mut c[i * n + c0..i * n + c0 + VECTORS * lanes];
-                    for (q, v) in T::vectors_mut::<S>(row).0.iter_mut().enumerate() {
-                        *v = epilogue.vector(simd, n, i0 + i, c0 + q * lanes, *v);
-                    }
-                }
-            }
+            self.vectors::<S, M, VECTORS>(simd, c0, c);
             c0 += VECTORS * lanes;
         }
-        while c0 + lanes <= end {
-            let mut acc = [zero; M];
-            if accumulate {
-                for (i, v) in acc.iter_mut().enumerate() {
-                    *v = T::vectors::<S>(&c[i * n + c0..i * n + c0 + lanes]).0[0];
-                }
-            }
-            for p in 0..k {
-                let x = T::vectors::<S>(&b[p * n + c0..p * n + c0 + lanes]).0[0];
-                for (i, v) in acc.iter_mut().enumerate() {
-                    *v = T::fma(simd, T::splat(simd, a.at(i0 + i, p)), x, *v);
-                }
-            }
-            for (i, &v) in acc.iter().enumerate() {
-                T::vectors_mut::<S>(&mut c[i * n + c0..i * n + c0 + lanes]).0[0] = v;
-            }
-            if !matches!(epilogue, Epilogue::Store) {
-                for i in 0..M {
-                    let v = &mut T::vectors_mut::<S>(&mut c[i * n + c0..i * n + c0 + lanes]).0[0];
-                    *v = epilogue.vector(simd, n, i0 + i, c0, *v);
-                }
-            }
+        if c0 + 2 * lanes <= end {
+            self.vectors::<S, M, 2>(simd, c0, c);
+            c0 += 2 * lanes;
+        }
+        if c0 + lanes <= end {
+            self.vectors::<S, M, 1>(simd, c0, c);
             c0 += lanes;
         }
         // The last columns in partial vectors (the lanes past `end` are zero and not stored).
