@@ -11,7 +11,20 @@ use ofm_dsl::model::{DataError, Model, Transition};
 use ofm_dsl::network::{Batch, BatchGrads, LatentGrid, Network, Sample};
 use ofm_dsl::outcome::Likelihood;
 use ofm_dsl::scalar::{Scalar, log_sum_exp, log_sum_exp_generic};
+use std::cell::Cell;
 use std::ops::Range;
+
+/// Buffers of [`EnsembleTarget::log_likelihood_batch`] (one set per thread).
+#[derive(Debug, Default)]
+struct GridScratch {
+    member_outputs: Vec<Vec<f64>>,
+    ys: Vec<f64>,
+    by_row: Vec<f64>,
+}
+
+thread_local! {
+    static GRID_SCRATCH: Cell<GridScratch> = Cell::new(GridScratch::default());
+}
 
 /// One observation in network units, with the slots the new object occupies.
 #[derive(Clone, Debug)]
@@ -183,28 +196,33 @@ impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
             latents: particles,
         };
         let m = self.model.n_members();
+        // This thread's buffers, reused across calls: the outputs of a member over the grid
+        // run to megabytes, and fresh ones would be zeroed and page-faulted every time.
+        let mut s = GRID_SCRATCH.take();
+        s.member_outputs.resize_with(m, Vec::new);
         // Each member's outputs over the grid, then the ensemble mixture at every pair.
-        let mut member_outputs = vec![Vec::new(); m];
-        for (k, outputs) in member_outputs.iter_mut().enumerate() {
+        for (k, outputs) in s.member_outputs.iter_mut().enumerate() {
             net.forward_latent_grid(self.model.member_params(k), &grid, outputs);
         }
         // Grid row t·n_p + p is observation t with particle p.
-        let ys: Vec<f64> = (0..n_t * n_p)
-            .map(|r| self.obs[range.start + r / n_p].y)
-            .collect();
-        let members: Vec<&[f64]> = member_outputs.iter().map(Vec::as_slice).collect();
-        let mut by_row = vec![0.0; n_t * n_p];
-        self.model
-            .outcome()
-            .log_mean_likelihood_rows(&members, &ys, &mut by_row);
-        let mut values = vec![0.0; n_p * n_t]; // [particle][observation]
-        for (r, &v) in by_row.iter().enumerate() {
-            values[(r % n_p) * n_t + r / n_p] = v;
+        s.ys.clear();
+        s.ys.extend((0..n_t * n_p).map(|r| self.obs[range.start + r / n_p].y));
+        s.by_row.resize(n_t * n_p, 0.0);
+        {
+            let members: Vec<&[f64]> = s.member_outputs[..m].iter().map(Vec::as_slice).collect();
+            self.model.outcome().log_mean_likelihood_rows(
+                &members,
+                &s.ys,
+                &mut s.by_row[..n_t * n_p],
+            );
         }
         // Summed over observations in order, per particle.
-        for (o, row) in out.iter_mut().zip(values.chunks_exact(n_t)) {
-            *o = row.iter().map(|v| v - self.log_jacobian).sum();
+        for (p, o) in out.iter_mut().enumerate() {
+            *o = (0..n_t)
+                .map(|t| s.by_row[t * n_p + p] - self.log_jacobian)
+                .sum();
         }
+        GRID_SCRATCH.set(s);
     }
 
     fn log_posterior_and_grad(&self, z: &[f64], n: usize) -> (f64, Vec<f64>) {
