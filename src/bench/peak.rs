@@ -118,6 +118,8 @@ pub fn bench_peak() -> Value {
         "throwing_forward_macs": forward,
         "train_step_mflop": train_flops * 1e-6,
         "train_step_floor_ms": train_flops / (all * 1e9) * 1e3,
+        // The throwing model program trains in f32 (`Mlp::gradient_precision`).
+        "train_step_f32_floor_ms": train_flops / (all_f32 * 1e9) * 1e3,
         "smc_update_mflop": smc_flops * 1e-6,
         "smc_update_floor_ms": smc_flops / (all * 1e9) * 1e3,
         "smc_grid_pair_macs": grid_pair,
