@@ -341,36 +341,27 @@ fn bias_relu_with_mask<T: Real>(bias: &[T], n: usize, c: &mut [T], d: &mut [T]) 
     }
 }
 
-/// Adds a latent-grid layer's context and latent terms to its per-pair product `y`
-/// (`m × n_t·n_z`, column `t·n_z + p`) for contexts `t0..t0 + n_t`, then applies ReLU when
-/// `relu`: `y[i][t·n_z + p] ← y[i][t·n_z + p] + (c[i][t0 + t] + d_t[i][p])`, where `c` is
-/// `context_terms` (row stride `ld`) and `d_t` is block `latent_of[t]` (`m × n_z`) of
-/// `latent_terms`.
+/// A latent-grid layer without a per-pair product (the first) at one context:
+/// `y[i][p] ← c[i·stride] + d[i][p]`, then ReLU when `relu`, where `c` is `context` and `d` is
+/// `latent` (`m × n_z`).
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-pub(crate) fn add_grid_terms<T: Real>(
-    (m, n_t, n_z): (usize, usize, usize),
+pub(crate) fn grid_terms<T: Real>(
+    (m, n_z): (usize, usize),
     y: &mut [T],
-    (context_terms, ld, t0): (&[T], usize, usize),
-    latent_terms: &[T],
-    latent_of: &[usize],
+    (context, stride): (&[T], usize),
+    latent: &[T],
     relu: bool,
 ) {
-    let n = n_t * n_z;
     for i in 0..m {
-        let y_i = &mut y[i * n..(i + 1) * n];
-        for ((t, y_it), &b) in y_i.chunks_exact_mut(n_z).enumerate().zip(latent_of) {
-            let c = context_terms[i * ld + t0 + t];
-            let d = &latent_terms[(b * m + i) * n_z..(b * m + i + 1) * n_z];
-            if relu {
-                for (v, &dv) in y_it.iter_mut().zip(d) {
-                    let pre = *v + (c + dv);
-                    *v = if pre > T::ZERO { pre } else { T::ZERO };
-                }
+        let c = context[i * stride];
+        let y_i = &mut y[i * n_z..(i + 1) * n_z];
+        for (v, &dv) in y_i.iter_mut().zip(&latent[i * n_z..(i + 1) * n_z]) {
+            let pre = c + dv;
+            *v = if relu && !(pre > T::ZERO) {
+                T::ZERO
             } else {
-                for (v, &dv) in y_it.iter_mut().zip(d) {
-                    *v += c + dv;
-                }
-            }
+                pre
+            };
         }
     }
 }

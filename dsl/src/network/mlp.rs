@@ -230,8 +230,7 @@ struct GridScratch<T> {
     latents: Vec<T>,
     /// Each layer's parts of the pre-activation that depend on the context or the latent only.
     terms: Vec<GridTerms<T>>,
-    /// Hidden layers of one chunk of contexts, ping-pong, `width × pairs` (column
-    /// `t·n_latents + p`).
+    /// Hidden layers at one context, ping-pong, `width × n_latents`.
     hidden: Vec<T>,
     next: Vec<T>,
 }
@@ -443,15 +442,7 @@ impl Mlp {
                 let relu = layer.act == super::Activation::Relu;
                 let latent = &terms.latent[block * m * n_z..(block + 1) * m * n_z];
                 if l == 0 {
-                    next.fill(T::ZERO);
-                    kernel::add_grid_terms(
-                        (m, 1, n_z),
-                        next,
-                        (&terms.context, n_t, t),
-                        latent,
-                        &[0],
-                        relu,
-                    );
+                    kernel::grid_terms((m, n_z), next, (&terms.context[t..], n_t), latent, relu);
                 } else {
                     // Later layers read the previous hidden layer through their first
                     // `inputs − extra` columns.
