@@ -357,11 +357,7 @@ pub(crate) fn grid_terms<T: Real>(
         let y_i = &mut y[i * n_z..(i + 1) * n_z];
         for (v, &dv) in y_i.iter_mut().zip(&latent[i * n_z..(i + 1) * n_z]) {
             let pre = c + dv;
-            *v = if relu && !(pre > T::ZERO) {
-                T::ZERO
-            } else {
-                pre
-            };
+            *v = if !relu || pre > T::ZERO { pre } else { T::ZERO };
         }
     }
 }
