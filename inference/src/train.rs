@@ -284,6 +284,8 @@ struct MemberWork {
     batch: Batch,
     grads: BatchGrads,
     z: Vec<f64>,
+    /// One row's ∂log p/∂(outputs).
+    out_grad: Vec<f64>,
     loss: f64,
     /// ∂(member's expected NLL)/∂μ, objects × L.
     d_mean: Vec<f64>,
@@ -483,6 +485,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
             batch,
             grads,
             z,
+            out_grad,
             loss,
             d_mean,
             d_log_std,
@@ -516,14 +519,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         let scale = self.data.len() as f64 / batch_idx.len() as f64 / s_count as f64;
         grads.reset(params.len(), batch);
         *loss = 0.0;
-        let mut g = [0.0; 8];
-        let mut g_heap = Vec::new();
-        let g = if n_out <= g.len() {
-            &mut g[..n_out]
-        } else {
-            g_heap.resize(n_out, 0.0);
-            &mut g_heap[..]
-        };
+        out_grad.resize(n_out, 0.0);
         net.vjp_batch(
             params,
             batch,
@@ -534,9 +530,9 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
                     .enumerate()
                 {
                     let t = batch_idx[r / s_count];
-                    let lp = outcome.log_likelihood_and_grad(o, self.data.outcomes[t], g);
+                    let lp = outcome.log_likelihood_and_grad(o, self.data.outcomes[t], out_grad);
                     *loss -= scale * lp;
-                    for (x, gi) in dd.iter_mut().zip(g.iter()) {
+                    for (x, gi) in dd.iter_mut().zip(out_grad.iter()) {
                         *x = -scale * gi;
                     }
                 }
@@ -571,7 +567,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         };
     }
 
-    /// Draws member `m`'s next minibatch and noise into `w` and runs its pass.
+    /// Draws the member's next minibatch and noise from its loader into `w` and runs its pass.
     fn draw_and_pass(
         &self,
         loader: &mut Loader,

@@ -17,8 +17,9 @@ const ROWS: usize = 4;
 /// operands.
 const VECTORS: usize = 4;
 
-/// What [`gemm`] does with each element of `A·B (+ C)` before storing it: the elementwise pass
-/// that would otherwise follow the product, done while the block is still in registers.
+/// What [`gemm`] does with each element of `A·B (+ C)`: the elementwise pass that would
+/// otherwise follow the product, applied to each register block right after it is stored,
+/// while it is still in L1.
 #[derive(Clone, Copy, Debug)]
 pub(crate) enum Epilogue<'a, T> {
     /// Store it.
@@ -584,13 +585,7 @@ mod tests {
             let a = Strided::rows(&a, k);
             let mut plain = vec![T::ZERO; m * n];
             gemm(m, n, k, a, &b, &mut plain, false, Epilogue::Store);
-            let relu_if = |relu: bool, pre: T| {
-                if relu && !(pre > T::ZERO) {
-                    T::ZERO
-                } else {
-                    pre
-                }
-            };
+            let relu_if = |relu: bool, pre: T| if !relu || pre > T::ZERO { pre } else { T::ZERO };
             let same = |got: &[T], want: &dyn Fn(usize) -> T, what: &str| {
                 for (i, g) in got.iter().enumerate() {
                     assert_eq!(
