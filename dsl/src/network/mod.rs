@@ -466,7 +466,7 @@ pub fn check_io(network: &IoDims, model: &IoDims) -> Result<(), BindError> {
     Ok(())
 }
 
-/// The floating-point precision of a network's batched passes. An [`Mlp`](mlp::Mlp) sets it
+/// The floating-point precision of a network's batched passes. An [`Mlp`] sets it
 /// separately for forward-only passes (predictions, likelihoods inside SMC, acquisition scores)
 /// and for passes with gradients (training, VI, MALA, design refinement); both default to
 /// `f64`, which keeps the adjoint exact.
