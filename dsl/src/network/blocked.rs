@@ -16,6 +16,9 @@ const ROWS: usize = 4;
 /// independent chains to hide the FMA latency on two ports while leaving registers for the
 /// operands.
 const VECTORS: usize = 4;
+/// Size of B above which [`gemm`] copies each panel of B to a contiguous buffer (when at least
+/// eight row blocks reuse it): beyond about half of L1, B's rows are far apart.
+const PACK_BYTES: usize = 32 * 1024;
 
 /// What [`gemm`] does with each element of `A·B (+ C)`: the elementwise pass that would
 /// otherwise follow the product, applied to each register block right after it is stored,
@@ -207,8 +210,21 @@ impl<T: Real> WithSimd for Product<'_, T> {
         // Panels of columns outermost, so that a panel of B (k × one block) stays in L1 while
         // every row block of C uses it.
         let panel = VECTORS * T::lanes::<S>();
+        // A tall, wide B spreads a panel over many pages; when enough row blocks reuse it, the
+        // panel is first copied to a contiguous buffer, as packing GEMMs do.
+        let pack = m >= 8 * ROWS && k * n * size_of::<T>() > PACK_BYTES;
+        let mut packed = Vec::new();
         for c0 in (0..n).step_by(panel) {
             let columns = c0..(c0 + panel).min(n);
+            let (b, ldb, b_shift) = if pack {
+                packed.clear();
+                for p in 0..k {
+                    packed.extend_from_slice(&b[p * n + columns.start..p * n + columns.end]);
+                }
+                (&packed[..], columns.len(), c0)
+            } else {
+                (b, n, 0)
+            };
             for (block, c_rows) in c.chunks_mut(ROWS * n).enumerate() {
                 let i0 = block * ROWS;
                 let rows = RowBlock {
@@ -217,6 +233,8 @@ impl<T: Real> WithSimd for Product<'_, T> {
                     k,
                     a,
                     b,
+                    ldb,
+                    b_shift,
                     accumulate,
                     epilogue,
                 };
@@ -238,7 +256,10 @@ struct RowBlock<'a, T> {
     n: usize,
     k: usize,
     a: Strided<'a, T>,
+    /// B with row stride `ldb`, its column `j − b_shift` holding column `j` of the product.
     b: &'a [T],
+    ldb: usize,
+    b_shift: usize,
     accumulate: bool,
     epilogue: Epilogue<'a, T>,
 }
@@ -253,6 +274,8 @@ impl<T: Real> RowBlock<'_, T> {
             k,
             a,
             b,
+            ldb,
+            b_shift,
             accumulate,
             epilogue,
         } = *self;
@@ -268,7 +291,8 @@ impl<T: Real> RowBlock<'_, T> {
             }
         }
         for p in 0..k {
-            let (row, _) = T::vectors::<S>(&b[p * n + c0..p * n + c0 + width]);
+            let start = p * ldb + c0 - b_shift;
+            let (row, _) = T::vectors::<S>(&b[start..start + width]);
             let row: &[T::Vector<S>; NV] = row.try_into().expect("NV vectors");
             for (i, acc_i) in acc.iter_mut().enumerate() {
                 let w = T::splat(simd, a.at(i0 + i, p));
@@ -304,6 +328,8 @@ impl<T: Real> RowBlock<'_, T> {
             k,
             a,
             b,
+            ldb,
+            b_shift,
             accumulate,
             epilogue,
         } = *self;
@@ -333,7 +359,8 @@ impl<T: Real> RowBlock<'_, T> {
                 }
             }
             for p in 0..k {
-                let x = T::load_partial(simd, &b[p * n + c0..p * n + end]);
+                let start = p * ldb + c0 - b_shift;
+                let x = T::load_partial(simd, &b[start..start + (end - c0)]);
                 for (i, v) in acc.iter_mut().enumerate() {
                     *v = T::fma(simd, T::splat(simd, a.at(i0 + i, p)), x, *v);
                 }
@@ -497,6 +524,7 @@ mod tests {
             (7, 9, 5),
             (3, 129, 17),
             (6, 40, 0),
+            (37, 300, 40),
         ] {
             for transposed in [false, true] {
                 let (rs, cs) = if transposed { (1, m) } else { (k + 1, 1) };

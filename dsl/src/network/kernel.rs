@@ -389,8 +389,8 @@ pub(crate) fn activate_with_derivative<T: Real>(act: Activation, y: &mut [T], d:
 }
 
 /// `out[r] += Σ_c z[r][c]` for a `out.len() × n` matrix `z` — the bias gradient. Each row is
-/// summed in vector lanes (lane `l` takes the columns `c ≡ l`), the lanes in a fixed order,
-/// then the leftover columns in order.
+/// summed in four vector accumulators (vector `q` into accumulator `q mod 4`), those and their
+/// lanes in a fixed order, then the leftover columns in order.
 pub(crate) fn add_row_sums<T: Real>(z: &[T], n: usize, out: &mut [T]) {
     struct RowSums<'a, T> {
         z: &'a [T],
@@ -404,11 +404,22 @@ pub(crate) fn add_row_sums<T: Real>(z: &[T], n: usize, out: &mut [T]) {
             let RowSums { z, n, out } = self;
             for (row, o) in z.chunks_exact(n).zip(out.iter_mut()) {
                 let (vectors, rest) = T::vectors::<S>(row);
-                let mut acc = T::splat(simd, T::ZERO);
-                for &v in vectors {
-                    acc = T::add_v(simd, acc, v);
+                // Four chains, so that the additions' latency overlaps.
+                let mut acc = [T::splat(simd, T::ZERO); 4];
+                let mut quads = vectors.chunks_exact(4);
+                for q in &mut quads {
+                    for (a, &v) in acc.iter_mut().zip(q) {
+                        *a = T::add_v(simd, *a, v);
+                    }
                 }
-                let mut s = T::lane_sum(simd, acc);
+                for (a, &v) in acc.iter_mut().zip(quads.remainder()) {
+                    *a = T::add_v(simd, *a, v);
+                }
+                let pairs = [
+                    T::add_v(simd, acc[0], acc[2]),
+                    T::add_v(simd, acc[1], acc[3]),
+                ];
+                let mut s = T::lane_sum(simd, T::add_v(simd, pairs[0], pairs[1]));
                 for &v in rest {
                     s += v;
                 }
