@@ -4,7 +4,8 @@
 //! A training step multiplies matrices of a few dozen rows by a few hundred columns (a member's
 //! minibatch × latent samples). At that size copying the operands into panels, as a packing
 //! GEMM does, costs about as much as the product, so these kernels read the operands where they
-//! lie and keep every partial sum of a block in registers.
+//! lie (only a B too large for L1, reused by many row blocks, is copied panel by panel) and
+//! keep every partial sum of a block in registers.
 
 use super::kernel::{Real, Strided};
 use pulp::{Arch, Simd, WithSimd};
