@@ -273,8 +273,8 @@ impl Optimizer for Adam {
         let t = state.t as f64;
         let bc1 = 1.0 - self.beta1.powf(t);
         let bc2 = 1.0 - self.beta2.powf(t);
-        // lr·(m/bc1)/(√(v/bc2) + eps) as (lr/bc1)·m/(√v/√bc2 + eps), PyTorch's arrangement:
-        // one division per parameter instead of three (divisions dominate the update).
+        // lr·(m/bc1)/(√(v/bc2) + eps) as (lr/bc1)·m/(√v·(1/√bc2) + eps), close to PyTorch's
+        // arrangement: one division per parameter instead of three (they dominate the update).
         adam_update(
             (self.lr / bc1, self.beta1, self.beta2, self.eps),
             bc2.sqrt().recip(),
