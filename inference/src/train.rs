@@ -705,6 +705,7 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
                 self.draw_and_pass(loader, &members[m], q_mean, &q_std, &mut lock(m));
             });
         }
+        let mut loss_sum = 0.0;
         for m in 0..m_count {
             let w = lock(m);
             if !w.loss.is_finite() {
@@ -716,8 +717,9 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
                     v,
                 ));
             }
+            loss_sum += w.loss;
         }
-        let loss_theta = (0..m_count).map(|m| lock(m).loss).sum::<f64>() / m_count as f64;
+        let loss_theta = loss_sum / m_count as f64;
         // Block-coordinate: θ is stepped (on copies, committed only if the step is accepted)
         // and the latent gradient recomputed with the new θ on the same minibatches.
         let updated_theta = match self.config.schedule {

@@ -260,20 +260,16 @@ pub(crate) fn affine_act<T: Real>(
     let y = &mut y[..m * n];
     let bias = &bias[..m];
     let w = Strided::rows(w, k);
+    // The bias is added after the product (one rounded addition) and ReLU applied as each
+    // block is stored; smooth activations take a separate pass.
     let relu = act == Activation::Relu;
-    // The bias is added after the product (one rounded addition) and ReLU applied, while the
-    // block is in registers; smooth activations take a separate pass.
     super::blocked::gemm(m, n, k, w, x, y, false, Epilogue::Bias { bias, relu });
-    match (act, derivs) {
-        (_, None) if relu || act == Activation::Identity => {}
-        (Activation::Identity, Some(d)) => d[..m * n].fill(T::ONE),
-        (Activation::Relu, Some(d)) => {
-            for (dv, &v) in d[..m * n].iter_mut().zip(y.iter()) {
-                *dv = if v > T::ZERO { T::ONE } else { T::ZERO };
-            }
-        }
-        (act, Some(d)) => activate_with_derivative(act, y, &mut d[..m * n]),
-        (act, None) => activate(act, y),
+    match derivs {
+        // ReLU is idempotent and its mask [pre > 0] equals [relu(pre) > 0], so the pass may
+        // see the activated values.
+        Some(d) => activate_with_derivative(act, y, &mut d[..m * n]),
+        None if act.is_smooth() => activate(act, y),
+        None => {}
     }
 }
 
@@ -300,44 +296,21 @@ pub(crate) fn transpose_convert<S: Real, T: Real>(
     }
 }
 
-/// Adds each row's bias entry to the `bias.len() × n` matrix `c`.
+/// `c ← max(c, 0)`, with the same comparison as `Activation::apply`.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn add_to_rows<T: Real>(bias: &[T], n: usize, c: &mut [T]) {
-    if n == 0 {
-        return;
-    }
-    for (row, &b) in c.chunks_exact_mut(n).zip(bias) {
-        row.iter_mut().for_each(|v| *v += b);
+fn relu<T: Real>(c: &mut [T]) {
+    for v in c.iter_mut() {
+        *v = if *v > T::ZERO { *v } else { T::ZERO };
     }
 }
 
-/// `c ← max(c + b, 0)` row by row, with the same comparison as `Activation::apply`.
+/// [`relu`] that also writes the derivative mask `[c > 0]` into `d`.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn bias_relu<T: Real>(bias: &[T], n: usize, c: &mut [T]) {
-    if n == 0 {
-        return;
-    }
-    for (row, &b) in c.chunks_exact_mut(n).zip(bias) {
-        for v in row.iter_mut() {
-            let pre = *v + b;
-            *v = if pre > T::ZERO { pre } else { T::ZERO };
-        }
-    }
-}
-
-/// [`bias_relu`] that also writes the derivative mask `[c + b > 0]` into `d`.
-#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn bias_relu_with_mask<T: Real>(bias: &[T], n: usize, c: &mut [T], d: &mut [T]) {
-    if n == 0 {
-        return;
-    }
-    for ((row, drow), &b) in c.chunks_exact_mut(n).zip(d.chunks_exact_mut(n)).zip(bias) {
-        for (v, dv) in row.iter_mut().zip(drow.iter_mut()) {
-            let pre = *v + b;
-            let pos = pre > T::ZERO;
-            *v = if pos { pre } else { T::ZERO };
-            *dv = if pos { T::ONE } else { T::ZERO };
-        }
+fn relu_with_mask<T: Real>(c: &mut [T], d: &mut [T]) {
+    for (v, dv) in c.iter_mut().zip(d.iter_mut()) {
+        let pos = *v > T::ZERO;
+        *v = if pos { *v } else { T::ZERO };
+        *dv = if pos { T::ONE } else { T::ZERO };
     }
 }
 
@@ -367,7 +340,7 @@ pub(crate) fn grid_terms<T: Real>(
 pub(crate) fn activate<T: Real>(act: Activation, y: &mut [T]) {
     match act {
         Activation::Identity => {}
-        Activation::Relu => bias_relu(&[T::ZERO], y.len(), y),
+        Activation::Relu => relu(y),
         smooth => y
             .iter_mut()
             .for_each(|v| *v = T::from_f64(smooth.apply(v.to_f64()))),
@@ -378,7 +351,7 @@ pub(crate) fn activate<T: Real>(act: Activation, y: &mut [T]) {
 pub(crate) fn activate_with_derivative<T: Real>(act: Activation, y: &mut [T], d: &mut [T]) {
     match act {
         Activation::Identity => d.fill(T::ONE),
-        Activation::Relu => bias_relu_with_mask(&[T::ZERO], y.len(), y, d),
+        Activation::Relu => relu_with_mask(y, d),
         smooth => {
             for (v, dv) in y.iter_mut().zip(d.iter_mut()) {
                 let (value, slope) = smooth.value_and_derivative(v.to_f64());

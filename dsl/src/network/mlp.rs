@@ -182,23 +182,19 @@ impl Mlp {
 /// Reusable buffers of the batched passes (one set per thread; see [`with_scratch`]).
 #[derive(Debug, Default)]
 struct Scratch {
-    tape: Tape,
-    extra: Vec<f64>,
-    /// The `f32` forward pass's tape, re-injected rows and parameters.
-    tape32: Tape<f32>,
-    extra32: Vec<f32>,
+    /// The parameters rounded to `f32`, for the passes in `f32`.
     params32: Vec<f32>,
     /// The `f32` adjoint's parameter gradient, added into the caller's `f64` one.
     dparams32: Vec<f32>,
-    vjp: AdjointScratch<f64>,
-    vjp32: AdjointScratch<f32>,
+    batch: PassScratch<f64>,
+    batch32: PassScratch<f32>,
     grid: GridScratch<f64>,
     grid32: GridScratch<f32>,
 }
 
-/// Buffers of the adjoint pass in `T` ([`Mlp::adjoint`]).
+/// Buffers of the batched forward and adjoint passes in `T` ([`Mlp::adjoint`]).
 #[derive(Debug, Default)]
-struct AdjointScratch<T> {
+struct PassScratch<T> {
     tape: Tape<T>,
     extra: Vec<T>,
     /// Outputs and their cotangents, sample-major, as the callback sees them.
@@ -579,15 +575,17 @@ impl Network for Mlp {
             out.resize(batch.len() * o, 0.0);
             match self.forward_precision {
                 Precision::F64 => {
-                    let layers = self.forward_tape(params, batch, &mut s.tape, &mut s.extra, false);
-                    kernel::transpose(o, batch.len(), s.tape.output(&layers), batch.len(), out);
+                    let f = &mut s.batch;
+                    let layers = self.forward_tape(params, batch, &mut f.tape, &mut f.extra, false);
+                    kernel::transpose(o, batch.len(), f.tape.output(&layers), batch.len(), out);
                 }
                 Precision::F32 => {
                     s.params32.clear();
                     s.params32.extend(params.iter().map(|&v| v as f32));
+                    let f = &mut s.batch32;
                     let layers =
-                        self.forward_tape(&s.params32, batch, &mut s.tape32, &mut s.extra32, false);
-                    let y = s.tape32.output(&layers);
+                        self.forward_tape(&s.params32, batch, &mut f.tape, &mut f.extra, false);
+                    let y = f.tape.output(&layers);
                     kernel::transpose_convert(o, batch.len(), y, batch.len(), out);
                 }
             }
@@ -627,7 +625,7 @@ impl Network for Mlp {
         with_scratch(|s| match self.gradient_precision {
             Precision::F64 => {
                 let mut dparams = std::mem::take(&mut grads.params);
-                self.adjoint(params, batch, cotangent, &mut dparams, grads, &mut s.vjp);
+                self.adjoint(params, batch, cotangent, &mut dparams, grads, &mut s.batch);
                 grads.params = dparams;
             }
             Precision::F32 => {
@@ -642,7 +640,7 @@ impl Network for Mlp {
                     cotangent,
                     &mut dparams,
                     grads,
-                    &mut s.vjp32,
+                    &mut s.batch32,
                 );
                 for (g, &d) in grads.params.iter_mut().zip(&dparams) {
                     *g += f64::from(d);
@@ -663,7 +661,7 @@ impl Mlp {
         mut cotangent: F,
         dparams: &mut [T],
         grads: &mut BatchGrads,
-        s: &mut AdjointScratch<T>,
+        s: &mut PassScratch<T>,
     ) where
         F: FnMut(&[f64], &mut [f64]),
     {
