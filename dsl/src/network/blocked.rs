@@ -45,53 +45,7 @@ pub(crate) enum Epilogue<'a, T> {
 }
 
 impl<T: Real> Epilogue<'_, T> {
-    /// The epilogue of the vector at row `i`, columns `j..j + lanes`, of an `n`-column `C`.
-    #[inline(always)]
-    fn vector<S: Simd>(
-        &self,
-        simd: S,
-        n: usize,
-        i: usize,
-        j: usize,
-        v: T::Vector<S>,
-    ) -> T::Vector<S> {
-        match *self {
-            Epilogue::Store => v,
-            Epilogue::Bias { bias, relu } => {
-                let v = T::add_v(simd, v, T::splat(simd, bias[i]));
-                if relu {
-                    T::where_positive(simd, v, v)
-                } else {
-                    v
-                }
-            }
-            Epilogue::PositiveMask { mask, rows } if i < rows => {
-                let lanes = T::lanes::<S>();
-                let m = T::vectors::<S>(&mask[i * n + j..i * n + j + lanes]).0[0];
-                T::where_positive(simd, m, v)
-            }
-            Epilogue::PositiveMask { .. } => v,
-            Epilogue::Grid {
-                context,
-                stride,
-                latent,
-                relu,
-            } => {
-                let lanes = T::lanes::<S>();
-                let d = T::vectors::<S>(&latent[i * n + j..i * n + j + lanes]).0[0];
-                let terms = T::add_v(simd, T::splat(simd, context[i * stride]), d);
-                let v = T::add_v(simd, v, terms);
-                if relu {
-                    T::where_positive(simd, v, v)
-                } else {
-                    v
-                }
-            }
-        }
-    }
-
     /// The epilogue of element `(i, j)` of an `n`-column `C`.
-    #[inline(always)]
     fn scalar(&self, n: usize, i: usize, j: usize, x: T) -> T {
         let positive = |x: T, keep: T| if keep > T::ZERO { x } else { T::ZERO };
         match *self {
@@ -111,6 +65,194 @@ impl<T: Real> Epilogue<'_, T> {
                 let x = x + (context[i * stride] + latent[i * n + j]);
                 if relu { positive(x, x) } else { x }
             }
+        }
+    }
+}
+
+/// An [`Epilogue`] resolved to one variant, so that [`gemm`] is compiled once per variant and
+/// applies it to the accumulators in registers, with no branch per vector.
+trait Finish<T: Real>: Copy {
+    /// The epilogue of `NV` whole vectors of row `i`, columns `c0..`, of an `n`-column `C`.
+    fn vectors<S: Simd, const NV: usize>(
+        self,
+        simd: S,
+        n: usize,
+        i: usize,
+        c0: usize,
+        v: &mut [T::Vector<S>; NV],
+    );
+    /// The epilogue of row `i`, columns `c0..end` (fewer than a vector), of an `n`-column `C`;
+    /// the lanes past `end` are ignored.
+    fn partial<S: Simd>(
+        self,
+        simd: S,
+        n: usize,
+        i: usize,
+        c0: usize,
+        end: usize,
+        v: T::Vector<S>,
+    ) -> T::Vector<S>;
+}
+
+/// [`Epilogue::Store`].
+#[derive(Clone, Copy)]
+struct Stored;
+
+impl<T: Real> Finish<T> for Stored {
+    #[inline(always)]
+    fn vectors<S: Simd, const NV: usize>(
+        self,
+        _: S,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: &mut [T::Vector<S>; NV],
+    ) {
+    }
+    #[inline(always)]
+    fn partial<S: Simd>(
+        self,
+        _: S,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        v: T::Vector<S>,
+    ) -> T::Vector<S> {
+        v
+    }
+}
+
+/// [`Epilogue::Bias`] with `relu = RELU`.
+#[derive(Clone, Copy)]
+struct Biased<'a, T, const RELU: bool> {
+    bias: &'a [T],
+}
+
+impl<T: Real, const RELU: bool> Finish<T> for Biased<'_, T, RELU> {
+    #[inline(always)]
+    fn vectors<S: Simd, const NV: usize>(
+        self,
+        simd: S,
+        _: usize,
+        i: usize,
+        _: usize,
+        v: &mut [T::Vector<S>; NV],
+    ) {
+        let b = T::splat(simd, self.bias[i]);
+        for x in v.iter_mut() {
+            *x = T::add_v(simd, *x, b);
+            if RELU {
+                *x = T::where_positive(simd, *x, *x);
+            }
+        }
+    }
+    #[inline(always)]
+    fn partial<S: Simd>(
+        self,
+        simd: S,
+        n: usize,
+        i: usize,
+        c0: usize,
+        _: usize,
+        v: T::Vector<S>,
+    ) -> T::Vector<S> {
+        let mut v = [v];
+        self.vectors::<S, 1>(simd, n, i, c0, &mut v);
+        v[0]
+    }
+}
+
+/// [`Epilogue::PositiveMask`].
+#[derive(Clone, Copy)]
+struct Masked<'a, T> {
+    mask: &'a [T],
+    rows: usize,
+}
+
+impl<T: Real> Finish<T> for Masked<'_, T> {
+    #[inline(always)]
+    fn vectors<S: Simd, const NV: usize>(
+        self,
+        simd: S,
+        n: usize,
+        i: usize,
+        c0: usize,
+        v: &mut [T::Vector<S>; NV],
+    ) {
+        if i < self.rows {
+            let start = i * n + c0;
+            let (m, _) = T::vectors::<S>(&self.mask[start..start + NV * T::lanes::<S>()]);
+            for (x, &m) in v.iter_mut().zip(m) {
+                *x = T::where_positive(simd, m, *x);
+            }
+        }
+    }
+    #[inline(always)]
+    fn partial<S: Simd>(
+        self,
+        simd: S,
+        n: usize,
+        i: usize,
+        c0: usize,
+        end: usize,
+        v: T::Vector<S>,
+    ) -> T::Vector<S> {
+        if i < self.rows {
+            let m = T::load_partial(simd, &self.mask[i * n + c0..i * n + end]);
+            T::where_positive(simd, m, v)
+        } else {
+            v
+        }
+    }
+}
+
+/// [`Epilogue::Grid`] with `relu = RELU`.
+#[derive(Clone, Copy)]
+struct Gridded<'a, T, const RELU: bool> {
+    context: &'a [T],
+    stride: usize,
+    latent: &'a [T],
+}
+
+impl<T: Real, const RELU: bool> Finish<T> for Gridded<'_, T, RELU> {
+    #[inline(always)]
+    fn vectors<S: Simd, const NV: usize>(
+        self,
+        simd: S,
+        n: usize,
+        i: usize,
+        c0: usize,
+        v: &mut [T::Vector<S>; NV],
+    ) {
+        let context = T::splat(simd, self.context[i * self.stride]);
+        let start = i * n + c0;
+        let (d, _) = T::vectors::<S>(&self.latent[start..start + NV * T::lanes::<S>()]);
+        for (x, &d) in v.iter_mut().zip(d) {
+            // The two terms are summed first, as in the scalar form.
+            *x = T::add_v(simd, *x, T::add_v(simd, context, d));
+            if RELU {
+                *x = T::where_positive(simd, *x, *x);
+            }
+        }
+    }
+    #[inline(always)]
+    fn partial<S: Simd>(
+        self,
+        simd: S,
+        n: usize,
+        i: usize,
+        c0: usize,
+        end: usize,
+        v: T::Vector<S>,
+    ) -> T::Vector<S> {
+        let context = T::splat(simd, self.context[i * self.stride]);
+        let d = T::load_partial(simd, &self.latent[i * n + c0..i * n + end]);
+        let v = T::add_v(simd, v, T::add_v(simd, context, d));
+        if RELU {
+            T::where_positive(simd, v, v)
+        } else {
+            v
         }
     }
 }
@@ -198,6 +340,44 @@ impl<T: Real> WithSimd for Product<'_, T> {
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
+        match self.epilogue {
+            Epilogue::Store => self.run(simd, Stored),
+            Epilogue::Bias { bias, relu: false } => self.run(simd, Biased::<T, false> { bias }),
+            Epilogue::Bias { bias, relu: true } => self.run(simd, Biased::<T, true> { bias }),
+            Epilogue::PositiveMask { mask, rows } => self.run(simd, Masked { mask, rows }),
+            Epilogue::Grid {
+                context,
+                stride,
+                latent,
+                relu,
+            } => {
+                if relu {
+                    self.run(
+                        simd,
+                        Gridded::<T, true> {
+                            context,
+                            stride,
+                            latent,
+                        },
+                    )
+                } else {
+                    self.run(
+                        simd,
+                        Gridded::<T, false> {
+                            context,
+                            stride,
+                            latent,
+                        },
+                    )
+                }
+            }
+        }
+    }
+}
+
+impl<T: Real> Product<'_, T> {
+    #[inline(always)]
+    fn run<S: Simd, F: Finish<T>>(self, simd: S, finish: F) {
         let Product {
             m,
             n,
@@ -206,7 +386,7 @@ impl<T: Real> WithSimd for Product<'_, T> {
             b,
             c,
             accumulate,
-            epilogue,
+            ..
         } = self;
         // Panels of columns outermost, so that a panel of B (k × one block) stays in L1 while
         // every row block of C uses it.
@@ -237,7 +417,7 @@ impl<T: Real> WithSimd for Product<'_, T> {
                     ldb,
                     b_shift,
                     accumulate,
-                    epilogue,
+                    finish,
                 };
                 let columns = columns.clone();
                 match m - i0 {
@@ -251,8 +431,8 @@ impl<T: Real> WithSimd for Product<'_, T> {
     }
 }
 
-/// Rows `i0..i0 + M` of a [`Product`].
-struct RowBlock<'a, T> {
+/// Rows `i0..i0 + M` of a [`Product`], finished by `F`.
+struct RowBlock<'a, T, F> {
     i0: usize,
     n: usize,
     k: usize,
@@ -262,10 +442,10 @@ struct RowBlock<'a, T> {
     ldb: usize,
     b_shift: usize,
     accumulate: bool,
-    epilogue: Epilogue<'a, T>,
+    finish: F,
 }
 
-impl<T: Real> RowBlock<'_, T> {
+impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
     /// Columns `c0..c0 + NV·lanes` of the block's `M` rows of `C` into `c` (those rows).
     #[inline(always)]
     fn vectors<S: Simd, const M: usize, const NV: usize>(&self, simd: S, c0: usize, c: &mut [T]) {
@@ -278,7 +458,7 @@ impl<T: Real> RowBlock<'_, T> {
             ldb,
             b_shift,
             accumulate,
-            epilogue,
+            finish,
         } = *self;
         let width = NV * T::lanes::<S>();
         let zero = T::splat(simd, T::ZERO);
@@ -302,21 +482,11 @@ impl<T: Real> RowBlock<'_, T> {
                 }
             }
         }
-        for (i, acc_i) in acc.iter().enumerate() {
+        for (i, acc_i) in acc.iter_mut().enumerate() {
+            finish.vectors::<S, NV>(simd, n, i0 + i, c0, acc_i);
             let (v, _) = T::vectors_mut::<S>(&mut c[i * n + c0..i * n + c0 + width]);
             let v: &mut [T::Vector<S>; NV] = v.try_into().expect("NV vectors");
             *v = *acc_i;
-        }
-        // The epilogue re-reads the block from L1: applied to the accumulators, its code would
-        // keep LLVM from unrolling the stores, and they would live on the stack.
-        if !matches!(epilogue, Epilogue::Store) {
-            let lanes = T::lanes::<S>();
-            for i in 0..M {
-                let row = &mut c[i * n + c0..i * n + c0 + width];
-                for (q, v) in T::vectors_mut::<S>(row).0.iter_mut().enumerate() {
-                    *v = epilogue.vector(simd, n, i0 + i, c0 + q * lanes, *v);
-                }
-            }
         }
     }
 
@@ -332,7 +502,7 @@ impl<T: Real> RowBlock<'_, T> {
             ldb,
             b_shift,
             accumulate,
-            epilogue,
+            finish,
         } = *self;
         let lanes = T::lanes::<S>();
         let zero = T::splat(simd, T::ZERO);
@@ -367,14 +537,8 @@ impl<T: Real> RowBlock<'_, T> {
                 }
             }
             for (i, &v) in acc.iter().enumerate() {
+                let v = finish.partial(simd, n, i0 + i, c0, end, v);
                 T::store_partial(simd, &mut c[i * n + c0..i * n + end], v);
-            }
-            if !matches!(epilogue, Epilogue::Store) {
-                for i in 0..M {
-                    for col in c0..end {
-                        c[i * n + col] = epilogue.scalar(n, i0 + i, col, c[i * n + col]);
-                    }
-                }
             }
         }
     }
