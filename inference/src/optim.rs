@@ -107,6 +107,20 @@ pub trait Optimizer {
 /// coordinate can be named in the rejection.
 #[must_use]
 pub fn first_non_finite(values: &[f64]) -> Option<(usize, f64)> {
+    // `x · 0` is ±0 for a finite x and NaN otherwise, so one vectorised sum in eight chains
+    // says whether to look; the search runs only when something is there to name.
+    let mut chains = [0.0f64; 8];
+    let blocks = values.chunks_exact(8);
+    let tail = blocks.remainder();
+    for block in blocks {
+        for (c, &x) in chains.iter_mut().zip(block) {
+            *c += x * 0.0;
+        }
+    }
+    let all_finite = chains.iter().chain(tail).all(|v| v.is_finite());
+    if all_finite {
+        return None;
+    }
     values
         .iter()
         .copied()
@@ -595,5 +609,19 @@ mod tests {
         let (i, v) = first_non_finite(&[1.0, f64::NAN, f64::INFINITY]).unwrap();
         assert_eq!(i, 1);
         assert!(v.is_nan());
+        // In the vectorised blocks and in the tail, and for either infinity.
+        for len in [8, 17, 40] {
+            for at in [0, 7, len - 1] {
+                for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+                    let mut v = vec![1.5; len];
+                    v[at] = bad;
+                    v[len - 1] = if at == len - 1 { bad } else { -2.0 };
+                    let (i, got) = first_non_finite(&v).unwrap();
+                    assert_eq!(i, at);
+                    assert_eq!(got.to_bits(), bad.to_bits());
+                }
+            }
+            assert_eq!(first_non_finite(&vec![f64::MAX; len]), None);
+        }
     }
 }
