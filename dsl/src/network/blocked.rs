@@ -545,12 +545,12 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
 }
 
 /// `C += A·Bᵀ` with `A` `m × k`, `B` `n × k` (both contiguous) and `C` `m × n` with row stride
-/// `ldc`: dot products over `k` (the batch, in the weight gradient `dW += dZ·Xᵀ`), 4 × 4 at a
-/// time, one vector accumulator each.
+/// `ldc`: dot products over `k` (the batch, in the weight gradient `dW += dZ·Xᵀ`), sixteen at a
+/// time (4 × 4, or 2 × 8 and 1 × 16 for the last rows), one vector accumulator each.
 ///
-/// Lane `l` sums the terms `p ≡ l` (mod lanes) in order and the lanes are then added in the
-/// instruction set's fixed order, so results are deterministic on a machine but may differ in
-/// rounding between vector widths.
+/// Lane `l` sums the terms `p ≡ l` (mod lanes) in order, and the lanes are then added in a
+/// fixed tree, so results are deterministic on a machine but may differ in rounding between
+/// vector widths.
 pub(crate) fn gemm_abt<T: Real>(
     m: usize,
     n: usize,
@@ -585,60 +585,165 @@ struct Dots<'a, T> {
     ldc: usize,
 }
 
+/// Dot products one block of [`gemm_abt`] holds.
+const DOTS: usize = 16;
+
 impl<T: Real> WithSimd for Dots<'_, T> {
     type Output = ();
 
     #[inline(always)]
-    fn with_simd<S: Simd>(self, simd: S) {
-        let Dots {
-            m,
-            n,
-            k,
-            a,
-            b,
-            c,
-            ldc,
-        } = self;
+    fn with_simd<S: Simd>(mut self, simd: S) {
+        let tree = SumTree::new(simd);
+        let mut i0 = 0;
+        while i0 < self.m {
+            i0 += match self.m - i0 {
+                1 => self.rows::<S, 1, 16>(simd, &tree, i0),
+                2 | 3 => self.rows::<S, 2, 8>(simd, &tree, i0),
+                _ => self.rows::<S, 4, 4>(simd, &tree, i0),
+            };
+        }
+    }
+}
+
+impl<T: Real> Dots<'_, T> {
+    /// Rows `i0..i0 + MR` of `C`, `NR` columns at a time (`MR · NR` = [`DOTS`]); returns `MR`.
+    #[inline(always)]
+    fn rows<S: Simd, const MR: usize, const NR: usize>(
+        &mut self,
+        simd: S,
+        tree: &SumTree<T, S>,
+        i0: usize,
+    ) -> usize {
+        let Dots { n, k, a, b, .. } = *self;
         let lanes = T::lanes::<S>();
         let whole = k / lanes;
         let zero = T::splat(simd, T::ZERO);
-        for i0 in (0..m).step_by(4) {
-            // A partial block repeats its last row or column and stores only the valid ones.
-            let ri: [usize; 4] = std::array::from_fn(|i| (i0 + i).min(m - 1));
-            let av: [&[T::Vector<S>]; 4] =
-                std::array::from_fn(|i| T::vectors::<S>(&a[ri[i] * k..ri[i] * k + k]).0);
-            for j0 in (0..n).step_by(4) {
-                let rj: [usize; 4] = std::array::from_fn(|j| (j0 + j).min(n - 1));
-                let bv: [&[T::Vector<S>]; 4] =
-                    std::array::from_fn(|j| T::vectors::<S>(&b[rj[j] * k..rj[j] * k + k]).0);
-                let mut acc = [[zero; 4]; 4];
-                for q in 0..whole {
-                    let x: [T::Vector<S>; 4] = std::array::from_fn(|i| av[i][q]);
-                    let y: [T::Vector<S>; 4] = std::array::from_fn(|j| bv[j][q]);
-                    for (acc_i, &xi) in acc.iter_mut().zip(&x) {
-                        for (v, &yj) in acc_i.iter_mut().zip(&y) {
-                            *v = T::fma(simd, xi, yj, *v);
-                        }
-                    }
-                }
-                // Reduced with static indices, so that `acc` stays in registers.
-                let mut sums = [[T::ZERO; 4]; 4];
-                for i in 0..4 {
-                    for j in 0..4 {
-                        sums[i][j] = T::lane_sum(simd, acc[i][j]);
-                    }
-                }
-                for i in 0..(m - i0).min(4) {
-                    for j in 0..(n - j0).min(4) {
-                        let mut s = sums[i][j];
-                        for p in whole * lanes..k {
-                            s = a[ri[i] * k + p].mul_add(b[rj[j] * k + p], s);
-                        }
-                        c[(i0 + i) * ldc + j0 + j] += s;
+        let av: [&[T::Vector<S>]; MR] =
+            std::array::from_fn(|i| T::vectors::<S>(&a[(i0 + i) * k..(i0 + i + 1) * k]).0);
+        for j0 in (0..n).step_by(NR) {
+            // A partial block repeats its last column and stores only the valid ones.
+            let rj: [usize; NR] = std::array::from_fn(|j| (j0 + j).min(n - 1));
+            let bv: [&[T::Vector<S>]; NR] =
+                std::array::from_fn(|j| T::vectors::<S>(&b[rj[j] * k..rj[j] * k + k]).0);
+            let mut acc = [[zero; NR]; MR];
+            for q in 0..whole {
+                for (acc_i, x) in acc.iter_mut().zip(&av) {
+                    let x = x[q];
+                    for (v, y) in acc_i.iter_mut().zip(&bv) {
+                        *v = T::fma(simd, x, y[q], *v);
                     }
                 }
             }
+            let mut flat = [zero; DOTS];
+            for (t, f) in flat.iter_mut().enumerate() {
+                *f = acc[t / NR][t % NR];
+            }
+            let sums = tree.sums(simd, flat);
+            for i in 0..MR {
+                for j in 0..NR.min(n - j0) {
+                    let mut s = sums[i * NR + j];
+                    for p in whole * lanes..k {
+                        s = a[(i0 + i) * k + p].mul_add(b[rj[j] * k + p], s);
+                    }
+                    self.c[(i0 + i) * self.ldc + j0 + j] += s;
+                }
+            }
         }
+        MR
+    }
+}
+
+/// The lane sums of [`DOTS`] vectors by a transposing tree: each level adds the upper half of
+/// every vector's unsummed span onto its lower half and merges each pair of vectors into one,
+/// so sixteen sums cost fifteen merges instead of sixteen horizontal reductions.
+struct SumTree<T: Real, S: Simd> {
+    /// `keep_first[l]` is positive in the lanes that level `l` takes from the first vector
+    /// of a pair (`j mod 2h < h` for the level's half-span `h`), negative elsewhere.
+    keep_first: [T::Vector<S>; 4],
+}
+
+impl<T: Real, S: Simd> SumTree<T, S> {
+    #[inline(always)]
+    fn new(simd: S) -> Self {
+        let lanes = T::lanes::<S>();
+        let keep_first = std::array::from_fn(|level| {
+            let half = (lanes >> (level + 1)).max(1);
+            let pattern: [T; DOTS] = std::array::from_fn(|j| {
+                T::from_f64(if j % (2 * half) < half { 1.0 } else { -1.0 })
+            });
+            match T::vectors::<S>(&pattern[..lanes.min(DOTS)]).0 {
+                [v, ..] => *v,
+                [] => T::splat(simd, T::ONE),
+            }
+        });
+        SumTree { keep_first }
+    }
+
+    /// Level `level` (half-span `lanes >> (level + 1)`) on `v`, pairs `(2s, 2s + 1)` into `s`.
+    #[inline(always)]
+    fn merge<const H: usize>(
+        &self,
+        simd: S,
+        level: usize,
+        v: &[T::Vector<S>],
+    ) -> [T::Vector<S>; H] {
+        let lanes = T::lanes::<S>();
+        let half = lanes >> (level + 1);
+        // A loop, not `array::from_fn`: a closure would be compiled without the instruction
+        // set's target features.
+        let mut merged = [v[0]; H];
+        for (s, m) in merged.iter_mut().enumerate() {
+            let (x, y) = (v[2 * s], v[2 * s + 1]);
+            // Lane j + half of x onto lane j, lane j − half of y onto lane j.
+            let x = T::add_v(simd, x, T::rotate_up(simd, x, lanes - half));
+            let y = T::add_v(simd, y, T::rotate_up(simd, y, half));
+            *m = T::select_positive(simd, self.keep_first[level], x, y);
+        }
+        merged
+    }
+
+    #[inline(always)]
+    fn sums(&self, simd: S, v: [T::Vector<S>; DOTS]) -> [T; DOTS] {
+        let lanes = T::lanes::<S>();
+        if !matches!(lanes, 2 | 4 | 8 | 16) {
+            let mut sums = [T::ZERO; DOTS];
+            for (s, &x) in sums.iter_mut().zip(&v) {
+                *s = T::lane_sum(simd, x);
+            }
+            return sums;
+        }
+        // After log2(lanes) levels, vector g holds the sums of inputs lanes·g + r, input
+        // r at lane bitreverse(r) (each level interleaves the halves of a pair).
+        let mut out = [T::ZERO; DOTS];
+        let mut put = |vs: &[T::Vector<S>]| {
+            for (chunk, x) in out.chunks_exact_mut(lanes).zip(vs) {
+                T::vectors_mut::<S>(chunk).0[0] = *x;
+            }
+        };
+        let l1: [T::Vector<S>; 8] = self.merge(simd, 0, &v);
+        if lanes == 2 {
+            put(&l1);
+        } else {
+            let l2: [T::Vector<S>; 4] = self.merge(simd, 1, &l1);
+            if lanes == 4 {
+                put(&l2);
+            } else {
+                let l3: [T::Vector<S>; 2] = self.merge(simd, 2, &l2);
+                if lanes == 8 {
+                    put(&l3);
+                } else {
+                    let l4: [T::Vector<S>; 1] = self.merge(simd, 3, &l3);
+                    put(&l4);
+                }
+            }
+        }
+        let bits = lanes.trailing_zeros();
+        let mut sums = [T::ZERO; DOTS];
+        for (t, s) in sums.iter_mut().enumerate() {
+            let r = t % lanes;
+            *s = out[t - r + (r.reverse_bits() >> (usize::BITS - bits))];
+        }
+        sums
     }
 }
 
@@ -815,6 +920,48 @@ mod tests {
         }
         check(|x| x);
         check(|x| x as f32);
+    }
+
+    /// The lane-sum tree on every instruction set this machine has (lane counts 1 to 16 in
+    /// the two precisions), against a plain sum of each vector's lanes.
+    #[test]
+    fn lane_sums_match_plain_sums_on_every_instruction_set() {
+        struct Check;
+        impl WithSimd for Check {
+            type Output = ();
+            fn with_simd<S: Simd>(self, simd: S) {
+                fn run<T: Real, S: Simd>(simd: S) {
+                    let lanes = T::lanes::<S>();
+                    // Small integers: every order of summation gives the exact sum.
+                    let values: Vec<T> = (0..DOTS * lanes)
+                        .map(|i| T::from_f64(((i * 37) % 101) as f64 - 50.0))
+                        .collect();
+                    let v: [T::Vector<S>; DOTS] =
+                        std::array::from_fn(|t| T::vectors::<S>(&values[t * lanes..]).0[0]);
+                    let sums = SumTree::<T, S>::new(simd).sums(simd, v);
+                    for (t, got) in sums.iter().enumerate() {
+                        let want: f64 = values[t * lanes..(t + 1) * lanes]
+                            .iter()
+                            .map(|x| x.to_f64())
+                            .sum();
+                        assert_eq!(got.to_f64(), want, "vector {t} of {lanes} lanes");
+                    }
+                }
+                run::<f32, S>(simd);
+                run::<f64, S>(simd);
+            }
+        }
+        Simd::vectorize(pulp::Scalar::new(), Check);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if let Some(simd) = pulp::x86::V3::try_new() {
+                Simd::vectorize(simd, Check);
+            }
+            if let Some(simd) = pulp::x86::V4::try_new() {
+                Simd::vectorize(simd, Check);
+            }
+        }
+        Arch::new().dispatch(Check);
     }
 
     #[test]

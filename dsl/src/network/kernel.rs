@@ -67,6 +67,15 @@ pub(crate) trait Real:
         mask: Self::Vector<S>,
         a: Self::Vector<S>,
     ) -> Self::Vector<S>;
+    /// `a` where `mask > 0`, else `b`, lane by lane.
+    fn select_positive<S: Simd>(
+        simd: S,
+        mask: Self::Vector<S>,
+        a: Self::Vector<S>,
+        b: Self::Vector<S>,
+    ) -> Self::Vector<S>;
+    /// `v` with lane `j` moved to lane `(j + amount) mod lanes`.
+    fn rotate_up<S: Simd>(simd: S, v: Self::Vector<S>, amount: usize) -> Self::Vector<S>;
     /// The sum of the lanes (in `S`'s fixed order).
     fn lane_sum<S: Simd>(simd: S, v: Self::Vector<S>) -> Self;
     /// The first `x.len()` (fewer than `lanes`) lanes loaded from `x`, the rest 0.
@@ -82,7 +91,7 @@ pub(crate) trait Real:
 /// `Real` for a float type, with the names of pulp's vector operations on it.
 macro_rules! impl_real {
     ($t:ty, $v:ident, $lanes:ident, $splat:ident, $fma:ident, $add:ident,
-     $greater:ident, $select:ident, $sum:ident, $split:ident, $split_mut:ident,
+     $greater:ident, $select:ident, $rotate:ident, $sum:ident, $split:ident, $split_mut:ident,
      $load_partial:ident, $store_partial:ident) => {
         impl Real for $t {
             const ZERO: $t = 0.0;
@@ -108,6 +117,14 @@ macro_rules! impl_real {
             fn where_positive<S: Simd>(simd: S, mask: S::$v, a: S::$v) -> S::$v {
                 let zero = simd.$splat(0.0);
                 simd.$select(simd.$greater(mask, zero), a, zero)
+            }
+            #[inline(always)]
+            fn select_positive<S: Simd>(simd: S, mask: S::$v, a: S::$v, b: S::$v) -> S::$v {
+                simd.$select(simd.$greater(mask, simd.$splat(0.0)), a, b)
+            }
+            #[inline(always)]
+            fn rotate_up<S: Simd>(simd: S, v: S::$v, amount: usize) -> S::$v {
+                simd.$rotate(v, amount)
             }
             #[inline(always)]
             fn lane_sum<S: Simd>(simd: S, v: S::$v) -> $t {
@@ -151,6 +168,7 @@ impl_real!(
     add_f64s,
     greater_than_f64s,
     select_f64s,
+    rotate_right_f64s,
     reduce_sum_f64s,
     as_simd_f64s,
     as_mut_simd_f64s,
@@ -166,6 +184,7 @@ impl_real!(
     add_f32s,
     greater_than_f32s,
     select_f32s,
+    rotate_right_f32s,
     reduce_sum_f32s,
     as_simd_f32s,
     as_mut_simd_f32s,
