@@ -8,7 +8,7 @@
 use crate::distributions::{
     Bernoulli as BernoulliDist, bernoulli_logit_log_prob, normal_log_density,
 };
-use crate::scalar::{Dual64, Scalar, exp_vectorisable, sigmoid};
+use crate::scalar::{Dual64, Scalar, exp_vectorisable, sigmoid, sum_ln};
 use multiversion::multiversion;
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -180,6 +180,23 @@ pub trait Likelihood: Clone + Debug + Send + Sync {
             *o = self.log_mean_likelihood(&pair, y);
         }
     }
+    /// `Σ_r log p(ys[r] | outputs_r)` over `ys.len()` rows of outputs (row-major,
+    /// `rows × n_outputs`), with row r's gradient w.r.t. its outputs written into the same
+    /// place of `grads`. The default loops over
+    /// [`log_likelihood_and_grad`](Likelihood::log_likelihood_and_grad); the Gaussian head runs
+    /// vectorised passes.
+    fn log_likelihood_and_grad_rows(&self, outputs: &[f64], ys: &[f64], grads: &mut [f64]) -> f64 {
+        let k = self.n_outputs();
+        if k == 0 {
+            return ys.iter().map(|&y| self.log_likelihood::<f64>(&[], y)).sum();
+        }
+        outputs
+            .chunks_exact(k)
+            .zip(grads.chunks_exact_mut(k))
+            .zip(ys)
+            .map(|((o, g), &y)| self.log_likelihood_and_grad(o, y, g))
+            .sum()
+    }
     /// log p(y | outputs) and its gradient w.r.t. the outputs (written into `grad`).
     /// The default uses one forward-mode pass per output.
     fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
@@ -283,6 +300,48 @@ impl Bernoulli {
 
 /// Rows per block of [`gaussian_mixture_rows`].
 const MIXTURE_BLOCK: usize = 64;
+
+/// `Σ_r [−½u_r² − ln σ_r]` and each row's gradient for the heteroscedastic head (rows of
+/// `(μ, s)`, `σ = min_scale + e^s`), in blocks: compiled per instruction set, since the fused
+/// multiply–adds of [`exp_vectorisable`] are a library call on the baseline target.
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn heteroscedastic_rows(min_scale: f64, outputs: &[f64], ys: &[f64], grads: &mut [f64]) -> f64 {
+    const BLOCK: usize = 16;
+    let mut total = 0.0;
+    let blocks = outputs.chunks(2 * BLOCK).zip(grads.chunks_mut(2 * BLOCK));
+    for ((o, g), ys) in blocks.zip(ys.chunks(BLOCK)) {
+        // Fixed-size blocks (the last padded with rows that add nothing), so that
+        // the arithmetic loop has no bounds checks and vectorises.
+        let mut mean = [0.0; BLOCK];
+        let mut log_scale = [0.0; BLOCK];
+        let mut y = [0.0; BLOCK];
+        for (r, &yr) in ys.iter().enumerate() {
+            mean[r] = o[2 * r];
+            log_scale[r] = o[2 * r + 1];
+            y[r] = yr;
+        }
+        let (mut d_mean, mut d_log_scale) = ([0.0; BLOCK], [0.0; BLOCK]);
+        let (mut squares, mut sigmas) = ([0.0; BLOCK], [0.0; BLOCK]);
+        for r in 0..BLOCK {
+            let e = exp_vectorisable(log_scale[r]);
+            let sigma = e + min_scale;
+            let inv = 1.0 / sigma;
+            let u = (y[r] - mean[r]) * inv;
+            d_mean[r] = u * inv;
+            // d/ds of −½u² − ln σ with dσ/ds = e^s.
+            d_log_scale[r] = (u * u - 1.0) * inv * e;
+            squares[r] = u * u;
+            sigmas[r] = sigma;
+        }
+        for r in 0..ys.len() {
+            g[2 * r] = d_mean[r];
+            g[2 * r + 1] = d_log_scale[r];
+        }
+        let valid = ys.len();
+        total += -0.5 * squares[..valid].iter().sum::<f64>() - sum_ln(&sigmas[..valid]);
+    }
+    total
+}
 
 /// [`Gaussian::log_mean_likelihood_rows`]: per block of rows, one pass per member computes
 /// `q_m = −½((y − μ_m)/σ_m)²`, `1/σ_m` and the running maximum of `q`; a second adds
@@ -430,6 +489,30 @@ impl Likelihood for Gaussian {
     fn log_mean_likelihood_rows(&self, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
         gaussian_mixture_rows(self.scale, members, ys, out);
     }
+    /// Blocks of rows in straight-line code: `e^s` by [`exp_vectorisable`] and `Σ ln σ` as the
+    /// logarithm of each block's product of mantissas plus its exponents (one logarithm per
+    /// block instead of one per row).
+    fn log_likelihood_and_grad_rows(&self, outputs: &[f64], ys: &[f64], grads: &mut [f64]) -> f64 {
+        let rows = ys.len();
+        let k = self.n_outputs();
+        let (outputs, grads) = (&outputs[..rows * k], &mut grads[..rows * k]);
+        let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
+        match self.scale {
+            GaussianScale::Fixed { sigma } => {
+                let inv = sigma.recip();
+                let mut squares = 0.0;
+                for ((&mean, g), &y) in outputs.iter().zip(grads.iter_mut()).zip(ys) {
+                    let u = (y - mean) * inv;
+                    *g = u * inv;
+                    squares += u * u;
+                }
+                -0.5 * squares - rows as f64 * (sigma.ln() + half_ln_2pi)
+            }
+            GaussianScale::Heteroscedastic { min_scale } => {
+                heteroscedastic_rows(min_scale, outputs, ys, grads) - rows as f64 * half_ln_2pi
+            }
+        }
+    }
     fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
         let sigma = self.sigma(outputs);
         let u = (y - outputs[0]) / sigma;
@@ -534,6 +617,9 @@ impl Likelihood for Outcome {
     }
     fn log_mean_likelihood_rows(&self, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
         dispatch!(self, l => l.log_mean_likelihood_rows(members, ys, out))
+    }
+    fn log_likelihood_and_grad_rows(&self, outputs: &[f64], ys: &[f64], grads: &mut [f64]) -> f64 {
+        dispatch!(self, l => l.log_likelihood_and_grad_rows(outputs, ys, grads))
     }
     fn log_likelihood_and_grad(&self, outputs: &[f64], y: f64, grad: &mut [f64]) -> f64 {
         dispatch!(self, l => l.log_likelihood_and_grad(outputs, y, grad))
@@ -669,6 +755,43 @@ mod tests {
             assert!((v1 - v2).abs() < 1e-14);
             for (a, b) in g1.iter().zip(&g2) {
                 assert!((a - b).abs() < 1e-13, "{head:?}: {a} vs {b}");
+            }
+        }
+    }
+
+    /// The rows form equals the per-row form for every head, over whole and partial blocks,
+    /// with log-scales far from 0.
+    #[test]
+    fn log_likelihood_and_grad_rows_equals_per_row() {
+        for head in every_head() {
+            let k = head.n_outputs();
+            for rows in [1usize, 16, 37] {
+                let outputs: Vec<f64> = (0..rows * k)
+                    .map(|i| ((i * 7919) % 29) as f64 * 0.5 - 7.0)
+                    .collect();
+                let ys: Vec<f64> = (0..rows).map(|r| (r % 2) as f64).collect();
+                let mut want_g = vec![0.0; rows * k];
+                let mut want = 0.0;
+                for r in 0..rows {
+                    want += head.log_likelihood_and_grad(
+                        &outputs[r * k..(r + 1) * k],
+                        ys[r],
+                        &mut want_g[r * k..(r + 1) * k],
+                    );
+                }
+                let mut got_g = vec![f64::NAN; rows * k];
+                let got = head.log_likelihood_and_grad_rows(&outputs, &ys, &mut got_g);
+                // e^s within 1 ulp of libm, Σ ln σ regrouped: ~1e-15 relative.
+                assert!(
+                    (got - want).abs() < 1e-12 * want.abs().max(1.0),
+                    "{head:?} {rows}: {got} vs {want}"
+                );
+                for (a, b) in got_g.iter().zip(&want_g) {
+                    assert!(
+                        (a - b).abs() < 1e-12 * b.abs().max(1.0),
+                        "{head:?}: {a} vs {b}"
+                    );
+                }
             }
         }
     }

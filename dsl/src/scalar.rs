@@ -94,6 +94,37 @@ mod tests {
     }
 }
 
+/// `Σ ln x_i` with one logarithm per block of sixteen: each positive normal `x = m·2^e` with
+/// `m ∈ [0.5, 1)` contributes `e` to an exact integer sum and `m` to a product (≥ 2^-16, so it
+/// cannot underflow), whose logarithm is taken once. Agrees with the plain sum to ~1e-15
+/// relative. Any zero, negative, subnormal, infinite or NaN entry sends the whole sum to the
+/// plain `Σ ln x_i`, which gives the IEEE result for it.
+#[inline]
+pub(crate) fn sum_ln(xs: &[f64]) -> f64 {
+    const MANTISSA: u64 = (1 << 52) - 1;
+    const HALF_EXPONENT: u64 = 1022 << 52;
+    let mut exponents = 0i64;
+    let mut logs = 0.0;
+    for block in xs.chunks(16) {
+        // Eight independent products, so that the multiplications vectorise.
+        let mut products = [1.0f64; 8];
+        let mut regular = true;
+        for (i, &x) in block.iter().enumerate() {
+            let bits = x.to_bits();
+            // Sign and exponent: a positive normal number has 1 ≤ field ≤ 2046.
+            let field = (bits >> 52) as i64;
+            regular &= (1..=2046).contains(&field);
+            exponents += field - 1022;
+            products[i % 8] *= f64::from_bits((bits & MANTISSA) | HALF_EXPONENT);
+        }
+        if !regular {
+            return xs.iter().map(|x| x.ln()).sum();
+        }
+        logs += products.iter().product::<f64>().ln();
+    }
+    logs + exponents as f64 * std::f64::consts::LN_2
+}
+
 /// `e^x` for `f64` in straight-line code that LLVM vectorises (libm's `exp` is an opaque call):
 /// Cody–Waite reduction `x = k ln 2 + r`, |r| ≤ ln 2 / 2, a degree-13 Taylor polynomial in `r`
 /// (truncation error < 1e-17 relative) by fused multiply–adds, and `2^k` applied in two exact
@@ -138,8 +169,8 @@ pub(crate) fn exp_vectorisable(x: f64) -> f64 {
 }
 
 #[cfg(test)]
-mod exp_tests {
-    use super::exp_vectorisable;
+mod vectorisable_tests {
+    use super::{exp_vectorisable, sum_ln};
 
     /// Within 1 ulp of libm's `exp` across the whole finite range, with the special values
     /// right.
@@ -173,5 +204,39 @@ mod exp_tests {
         assert_eq!(exp_vectorisable(710.0), f64::INFINITY);
         assert!(exp_vectorisable(f64::NAN).is_nan());
         assert_eq!(exp_vectorisable(0.0), 1.0);
+    }
+
+    /// The blocked sum of logarithms equals the plain one over wide exponent ranges and
+    /// lengths that end mid-block, and defers to it for every irregular input.
+    #[test]
+    fn sum_ln_equals_the_plain_sum() {
+        for len in [1usize, 15, 16, 17, 40, 161] {
+            let xs: Vec<f64> = (0..len)
+                .map(|i| {
+                    let m = 0.1 + ((i * 7919) % 97) as f64 / 10.0;
+                    m * 2f64.powi((i as i32 * 37) % 400 - 200)
+                })
+                .collect();
+            let want: f64 = xs.iter().map(|x| x.ln()).sum();
+            let got = sum_ln(&xs);
+            // ≤ 16 roundings per block product, then one logarithm: ~1e-15 relative.
+            assert!(
+                (got - want).abs() <= 1e-13 * want.abs().max(1.0),
+                "{len}: {got} vs {want}"
+            );
+        }
+        let with = |bad: f64| {
+            let mut xs = vec![2.0; 20];
+            xs[17] = bad;
+            sum_ln(&xs)
+        };
+        assert_eq!(with(0.0), f64::NEG_INFINITY);
+        assert_eq!(with(f64::INFINITY), f64::INFINITY);
+        assert!(with(-1.0).is_nan());
+        assert!(with(f64::NAN).is_nan());
+        let tiny = f64::MIN_POSITIVE / 8.0;
+        let want = 19.0 * 2f64.ln() + tiny.ln();
+        assert!((with(tiny) - want).abs() < 1e-12 * want.abs());
+        assert_eq!(sum_ln(&[]), 0.0);
     }
 }

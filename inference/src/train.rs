@@ -284,8 +284,8 @@ struct MemberWork {
     batch: Batch,
     grads: BatchGrads,
     z: Vec<f64>,
-    /// One row's ∂log p/∂(outputs).
-    out_grad: Vec<f64>,
+    /// Each row's outcome.
+    ys: Vec<f64>,
     loss: f64,
     /// ∂(member's expected NLL)/∂μ, objects × L.
     d_mean: Vec<f64>,
@@ -478,14 +478,13 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         let s_count = self.config.latent_samples;
         let net = self.model.net();
         let outcome = self.model.outcome();
-        let n_out = net.io().outputs;
         let MemberWork {
             batch_idx,
             eps,
             batch,
             grads,
             z,
-            out_grad,
+            ys,
             loss,
             d_mean,
             d_log_std,
@@ -496,9 +495,11 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
             *batch = Batch::for_dims(&net.io());
         }
         batch.clear();
+        ys.clear();
         let mut eps_at = 0;
         for &t in batch_idx.iter() {
             let objs = self.data.objects_of(t);
+            ys.extend(std::iter::repeat_n(self.data.outcomes[t], s_count));
             for _ in 0..s_count {
                 z.clear();
                 for &k in objs {
@@ -519,23 +520,12 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         let scale = self.data.len() as f64 / batch_idx.len() as f64 / s_count as f64;
         grads.reset(params.len(), batch);
         *loss = 0.0;
-        out_grad.resize(n_out, 0.0);
         net.vjp_batch(
             params,
             batch,
             |out, d_out| {
-                for (r, (o, dd)) in out
-                    .chunks_exact(n_out)
-                    .zip(d_out.chunks_exact_mut(n_out))
-                    .enumerate()
-                {
-                    let t = batch_idx[r / s_count];
-                    let lp = outcome.log_likelihood_and_grad(o, self.data.outcomes[t], out_grad);
-                    *loss -= scale * lp;
-                    for (x, gi) in dd.iter_mut().zip(out_grad.iter()) {
-                        *x = -scale * gi;
-                    }
-                }
+                *loss = -scale * outcome.log_likelihood_and_grad_rows(out, ys, d_out);
+                d_out.iter_mut().for_each(|x| *x *= -scale);
             },
             grads,
         );
