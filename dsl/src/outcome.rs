@@ -489,9 +489,9 @@ impl Likelihood for Gaussian {
     fn log_mean_likelihood_rows(&self, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
         gaussian_mixture_rows(self.scale, members, ys, out);
     }
-    /// Blocks of rows in straight-line code: `e^s` by [`exp_vectorisable`] and `Σ ln σ` as the
-    /// logarithm of each block's product of mantissas plus its exponents (one logarithm per
-    /// block instead of one per row).
+    /// Blocks of rows in straight-line code: `e^s` by a polynomial exponential that vectorises
+    /// (within 1 ulp of libm's) and `Σ ln σ` as the logarithm of each block's product of
+    /// mantissas plus its exponents (one logarithm per block instead of one per row).
     fn log_likelihood_and_grad_rows(&self, outputs: &[f64], ys: &[f64], grads: &mut [f64]) -> f64 {
         let rows = ys.len();
         let k = self.n_outputs();
