@@ -372,9 +372,11 @@ fn gaussian_mixture_rows(scale: GaussianScale, members: &[&[f64]], ys: &[f64], o
                     }
                     GaussianScale::Fixed { sigma } => sigma,
                 };
-                let u = (ys[l] - o[l * k]) / sigma;
+                // One division per term: u by the reciprocal.
+                let inv = 1.0 / sigma;
+                let u = (ys[l] - o[l * k]) * inv;
                 q_m[l] = -0.5 * u * u;
-                w_m[l] = 1.0 / sigma;
+                w_m[l] = inv;
                 shift[l] = if q_m[l] > shift[l] { q_m[l] } else { shift[l] };
             }
         }
