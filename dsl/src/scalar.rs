@@ -96,9 +96,9 @@ mod tests {
 
 /// `Σ ln x_i` with one logarithm per block of sixteen: each positive normal `x = m·2^e` with
 /// `m ∈ [0.5, 1)` contributes `e` to an exact integer sum and `m` to a product (≥ 2^-16, so it
-/// cannot underflow), whose logarithm is taken once. Agrees with the plain sum to ~1e-15
-/// relative. Any zero, negative, subnormal, infinite or NaN entry sends the whole sum to the
-/// plain `Σ ln x_i`, which gives the IEEE result for it.
+/// cannot underflow), whose logarithm is taken once. Differs from the plain sum by about 1e-15
+/// per block (the product's sixteen roundings). Any zero, negative, subnormal, infinite or NaN
+/// entry sends the whole sum to the plain `Σ ln x_i`, which gives the IEEE result for it.
 #[inline]
 pub(crate) fn sum_ln(xs: &[f64]) -> f64 {
     const MANTISSA: u64 = (1 << 52) - 1;
