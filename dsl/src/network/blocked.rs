@@ -22,8 +22,8 @@ const VECTORS: usize = 4;
 const PACK_BYTES: usize = 32 * 1024;
 
 /// What [`gemm`] does with each element of `A·B (+ C)`: the elementwise pass that would
-/// otherwise follow the product, applied to each register block right after it is stored,
-/// while it is still in L1.
+/// otherwise follow the product, applied to each register block's accumulators just before
+/// they are stored.
 #[derive(Clone, Copy, Debug)]
 pub(crate) enum Epilogue<'a, T> {
     /// Store it.
