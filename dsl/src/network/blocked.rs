@@ -349,28 +349,28 @@ impl<T: Real> WithSimd for Product<'_, T> {
                 context,
                 stride,
                 latent,
-                relu,
-            } => {
-                if relu {
-                    self.run(
-                        simd,
-                        Gridded::<T, true> {
-                            context,
-                            stride,
-                            latent,
-                        },
-                    )
-                } else {
-                    self.run(
-                        simd,
-                        Gridded::<T, false> {
-                            context,
-                            stride,
-                            latent,
-                        },
-                    )
-                }
-            }
+                relu: true,
+            } => self.run(
+                simd,
+                Gridded::<T, true> {
+                    context,
+                    stride,
+                    latent,
+                },
+            ),
+            Epilogue::Grid {
+                context,
+                stride,
+                latent,
+                relu: false,
+            } => self.run(
+                simd,
+                Gridded::<T, false> {
+                    context,
+                    stride,
+                    latent,
+                },
+            ),
         }
     }
 }
