@@ -299,7 +299,7 @@ impl Bernoulli {
 }
 
 /// Rows per block of [`gaussian_mixture_rows`].
-const MIXTURE_BLOCK: usize = 64;
+const MIXTURE_BLOCK: usize = 16;
 
 /// `Σ_r [−½u_r² − ln σ_r]` and each row's gradient for the heteroscedastic head (rows of
 /// `(μ, s)`, `σ = min_scale + e^s`), in blocks: compiled per instruction set, since the fused
@@ -345,45 +345,57 @@ fn heteroscedastic_rows(min_scale: f64, outputs: &[f64], ys: &[f64], grads: &mut
 
 /// [`Gaussian::log_mean_likelihood_rows`]: per block of rows, one pass per member computes
 /// `q_m = −½((y − μ_m)/σ_m)²`, `1/σ_m` and the running maximum of `q`; a second adds
-/// `e^{q_m − max}/σ_m`. Both vectorise.
+/// `e^{q_m − max}/σ_m`. Both run over fixed-size blocks (the last padded with rows whose
+/// results are dropped), so that they vectorise without tails or bounds checks.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 fn gaussian_mixture_rows(scale: GaussianScale, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
     const B: usize = MIXTURE_BLOCK;
-    let k = match scale {
-        GaussianScale::Heteroscedastic { .. } => 2,
-        GaussianScale::Fixed { .. } => 1,
-    };
     let log_norm = (members.len() as f64).ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
-    let mut q = vec![0.0; members.len() * B];
-    let mut inv_sigma = vec![0.0; members.len() * B];
+    let mut q = vec![[0.0; B]; members.len()];
+    let mut inv_sigma = vec![[0.0; B]; members.len()];
     for (block, (ys, out)) in ys.chunks(B).zip(out.chunks_mut(B)).enumerate() {
         let (start, len) = (block * B, ys.len());
+        let mut y = [0.0; B];
+        y[..len].copy_from_slice(ys);
         let mut shift = [f64::NEG_INFINITY; B];
-        for (m, member) in members.iter().enumerate() {
-            let o = &member[start * k..(start + len) * k];
-            let (q_m, w_m) = (
-                &mut q[m * B..m * B + len],
-                &mut inv_sigma[m * B..m * B + len],
-            );
-            for l in 0..len {
-                let sigma = match scale {
-                    GaussianScale::Heteroscedastic { min_scale } => {
-                        exp_vectorisable(o[l * k + 1]) + min_scale
+        for ((member, q_m), w_m) in members.iter().zip(&mut q).zip(&mut inv_sigma) {
+            let (mut mean, mut sigma) = ([0.0; B], [1.0; B]);
+            match scale {
+                GaussianScale::Heteroscedastic { min_scale } => {
+                    let o = &member[start * 2..(start + len) * 2];
+                    let mut log_scale = [0.0; B];
+                    if let Ok(o) = <&[f64; 2 * B]>::try_from(o) {
+                        for l in 0..B {
+                            mean[l] = o[2 * l];
+                            log_scale[l] = o[2 * l + 1];
+                        }
+                    } else {
+                        for (l, o) in o.chunks_exact(2).enumerate() {
+                            mean[l] = o[0];
+                            log_scale[l] = o[1];
+                        }
                     }
-                    GaussianScale::Fixed { sigma } => sigma,
-                };
+                    for l in 0..B {
+                        sigma[l] = exp_vectorisable(log_scale[l]) + min_scale;
+                    }
+                }
+                GaussianScale::Fixed { sigma: fixed } => {
+                    mean[..len].copy_from_slice(&member[start..start + len]);
+                    sigma = [fixed; B];
+                }
+            }
+            for l in 0..B {
                 // One division per term: u by the reciprocal.
-                let inv = 1.0 / sigma;
-                let u = (ys[l] - o[l * k]) * inv;
+                let inv = 1.0 / sigma[l];
+                let u = (y[l] - mean[l]) * inv;
                 q_m[l] = -0.5 * u * u;
                 w_m[l] = inv;
                 shift[l] = if q_m[l] > shift[l] { q_m[l] } else { shift[l] };
             }
         }
         let mut sum = [0.0; B];
-        for m in 0..members.len() {
-            let (q_m, w_m) = (&q[m * B..m * B + len], &inv_sigma[m * B..m * B + len]);
-            for l in 0..len {
+        for (q_m, w_m) in q.iter().zip(&inv_sigma) {
+            for l in 0..B {
                 // A zero-density member adds nothing (and −∞ − −∞ would be NaN).
                 let term = w_m[l] * exp_vectorisable(q_m[l] - shift[l]);
                 sum[l] += if q_m[l] == f64::NEG_INFINITY {
@@ -393,8 +405,8 @@ fn gaussian_mixture_rows(scale: GaussianScale, members: &[&[f64]], ys: &[f64], o
                 };
             }
         }
-        for l in 0..len {
-            out[l] = if shift[l] == f64::NEG_INFINITY && !sum[l].is_nan() {
+        for (l, out) in out.iter_mut().enumerate() {
+            *out = if shift[l] == f64::NEG_INFINITY && !sum[l].is_nan() {
                 f64::NEG_INFINITY
             } else {
                 shift[l] + sum[l].ln() - log_norm
