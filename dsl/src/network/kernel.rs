@@ -300,6 +300,9 @@ pub(crate) fn transpose(rows: usize, cols: usize, src: &[f64], lds: usize, dst: 
 }
 
 /// [`transpose`] between element types (rounding to the nearest value of the destination's).
+///
+/// The shapes the batched layers transpose have one short side (a few features or outputs
+/// against a long batch), so those get loops whose interleaved loads or stores vectorise.
 pub(crate) fn transpose_convert<S: Real, T: Real>(
     rows: usize,
     cols: usize,
@@ -307,11 +310,68 @@ pub(crate) fn transpose_convert<S: Real, T: Real>(
     lds: usize,
     dst: &mut [T],
 ) {
-    for r in 0..rows {
-        let s = &src[r * lds..r * lds + cols];
-        for (c, &v) in s.iter().enumerate() {
-            dst[c * rows + r] = T::from_f64(v.to_f64());
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    let dst = &mut dst[..rows * cols];
+    match (rows, cols) {
+        (1, _) => few_rows::<S, T, 1>(cols, src, lds, dst),
+        (2, _) => few_rows::<S, T, 2>(cols, src, lds, dst),
+        (_, 1) => few_cols::<S, T, 1>(rows, src, lds, dst),
+        (_, 2) => few_cols::<S, T, 2>(rows, src, lds, dst),
+        (_, 4) => few_cols::<S, T, 4>(rows, src, lds, dst),
+        _ => {
+            for r in 0..rows {
+                let s = &src[r * lds..r * lds + cols];
+                for (c, &v) in s.iter().enumerate() {
+                    dst[c * rows + r] = T::from_f64(v.to_f64());
+                }
+            }
         }
+    }
+}
+
+/// [`transpose_convert`] of `R` rows: each destination row gathers one column of the `R` source
+/// rows.
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn few_rows<S: Real, T: Real, const R: usize>(cols: usize, src: &[S], lds: usize, dst: &mut [T]) {
+    let mut lines = [&src[..0]; R];
+    for (r, line) in lines.iter_mut().enumerate() {
+        *line = &src[r * lds..r * lds + cols];
+    }
+    let (outs, _) = dst.as_chunks_mut::<R>();
+    for (c, out) in outs.iter_mut().enumerate().take(cols) {
+        for (o, line) in out.iter_mut().zip(&lines) {
+            *o = T::from_f64(line[c].to_f64());
+        }
+    }
+}
+
+/// [`transpose_convert`] of `C` columns: each destination row is a stride-`lds` column.
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn few_cols<S: Real, T: Real, const C: usize>(rows: usize, src: &[S], lds: usize, dst: &mut [T]) {
+    for (c, out) in dst.chunks_exact_mut(rows).enumerate() {
+        if lds == C {
+            let (lines, _) = src[..rows * C].as_chunks::<C>();
+            for (o, line) in out.iter_mut().zip(lines) {
+                *o = T::from_f64(line[c].to_f64());
+            }
+        } else {
+            for (o, line) in out.iter_mut().zip(src.chunks(lds)) {
+                *o = T::from_f64(line[c].to_f64());
+            }
+        }
+    }
+}
+
+/// `dst ← src` rounded to f32 (the parameters of a network whose passes run in f32); compiled
+/// per instruction set, since the conversion runs once per batched call.
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+pub(crate) fn round_to_f32(src: &[f64], dst: &mut Vec<f32>) {
+    dst.clear();
+    dst.resize(src.len(), 0.0);
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = s as f32;
     }
 }
 
@@ -497,5 +557,36 @@ mod tests {
             &mut sums,
         );
         assert_eq!(sums, [16.0, 41.0]);
+    }
+
+    /// Every shape path (few rows, few columns, general), with a padded and an exact leading
+    /// dimension, agrees with the definition `dst[c·rows + r] = src[r·lds + c]`, converting
+    /// to f32 on the way.
+    #[test]
+    fn transpose_convert_every_shape_path() {
+        for (rows, cols) in [
+            (1, 5),
+            (2, 7),
+            (2, 1),
+            (3, 1),
+            (5, 2),
+            (6, 4),
+            (3, 3),
+            (9, 5),
+        ] {
+            for pad in [0, 3] {
+                let lds = cols + pad;
+                let src: Vec<f64> = (0..rows * lds).map(|i| i as f64 * 0.37 - 1.1).collect();
+                let mut dst = vec![f32::NAN; rows * cols + 2];
+                transpose_convert(rows, cols, &src, lds, &mut dst);
+                for r in 0..rows {
+                    for c in 0..cols {
+                        assert_eq!(dst[c * rows + r], src[r * lds + c] as f32, "{rows}×{cols}");
+                    }
+                }
+                // Nothing beyond the transposed block is written.
+                assert!(dst[rows * cols..].iter().all(|v| v.is_nan()));
+            }
+        }
     }
 }

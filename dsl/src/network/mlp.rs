@@ -580,8 +580,7 @@ impl Network for Mlp {
                     kernel::transpose(o, batch.len(), f.tape.output(&layers), batch.len(), out);
                 }
                 Precision::F32 => {
-                    s.params32.clear();
-                    s.params32.extend(params.iter().map(|&v| v as f32));
+                    kernel::round_to_f32(params, &mut s.params32);
                     let f = &mut s.batch32;
                     let layers =
                         self.forward_tape(&s.params32, batch, &mut f.tape, &mut f.extra, false);
@@ -608,8 +607,7 @@ impl Network for Mlp {
             match self.forward_precision {
                 Precision::F64 => self.grid_pass(params, grid, &mut s.grid, out),
                 Precision::F32 => {
-                    s.params32.clear();
-                    s.params32.extend(params.iter().map(|&v| v as f32));
+                    kernel::round_to_f32(params, &mut s.params32);
                     self.grid_pass(&s.params32, grid, &mut s.grid32, out);
                 }
             }
@@ -629,8 +627,7 @@ impl Network for Mlp {
                 grads.params = dparams;
             }
             Precision::F32 => {
-                s.params32.clear();
-                s.params32.extend(params.iter().map(|&v| v as f32));
+                kernel::round_to_f32(params, &mut s.params32);
                 s.dparams32.clear();
                 s.dparams32.resize(params.len(), 0.0);
                 let mut dparams = std::mem::take(&mut s.dparams32);
