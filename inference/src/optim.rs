@@ -248,7 +248,7 @@ impl Adam {
 }
 
 /// Adam's state: first and second moment estimates and the number of steps taken.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct AdamState {
     /// First-moment (mean) estimate, one per parameter.
     pub m: Vec<f64>,
@@ -296,6 +296,57 @@ impl Optimizer for Adam {
             grad,
             (&mut state.m, &mut state.v),
         );
+    }
+}
+
+impl Adam {
+    /// The [`step`](Optimizer::step) from `(state, params)` written into `(next, next_params)`
+    /// (resized to fit), leaving the inputs untouched: an engine computes a step it may still
+    /// reject without copying the parameters and moments first. Bit-identical to `step`.
+    ///
+    /// # Panics
+    /// If `params`, `grad` and `state` differ in length, as [`step`](Optimizer::step).
+    pub fn step_into(
+        &self,
+        state: &AdamState,
+        params: &[f64],
+        grad: &[f64],
+        next: &mut AdamState,
+        next_params: &mut Vec<f64>,
+    ) {
+        assert_lengths(params.len(), grad.len(), state.m.len());
+        assert_lengths(params.len(), grad.len(), state.v.len());
+        let n = params.len();
+        next.t = state.t + 1;
+        let t = next.t as f64;
+        let bc1 = 1.0 - self.beta1.powf(t);
+        let bc2 = 1.0 - self.beta2.powf(t);
+        next_params.resize(n, 0.0);
+        next.m.resize(n, 0.0);
+        next.v.resize(n, 0.0);
+        adam_update_into(
+            (self.lr / bc1, self.beta1, self.beta2, self.eps),
+            bc2.sqrt().recip(),
+            (params, grad, &state.m, &state.v),
+            (next_params, &mut next.m, &mut next.v),
+        );
+    }
+}
+
+/// [`adam_update`] out of place: the same arithmetic, reading the old values and writing the new.
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn adam_update_into(
+    (step_size, b1, b2, eps): (f64, f64, f64, f64),
+    inv_sqrt_bc2: f64,
+    (params, grad, m, v): (&[f64], &[f64], &[f64], &[f64]),
+    (next_params, next_m, next_v): (&mut [f64], &mut [f64], &mut [f64]),
+) {
+    let old = params.iter().zip(grad).zip(m).zip(v);
+    let new = next_params.iter_mut().zip(next_m).zip(next_v);
+    for ((((&p, &g), &m), &v), ((p_new, m_new), v_new)) in old.zip(new) {
+        *m_new = b1 * m + (1.0 - b1) * g;
+        *v_new = b2 * v + (1.0 - b2) * g * g;
+        *p_new = p - step_size * *m_new / (v_new.sqrt() * inv_sqrt_bc2 + eps);
     }
 }
 
@@ -421,6 +472,28 @@ mod tests {
         const C: [f64; 3] = [1.0, -2.0, 0.5];
         for i in 0..3 {
             grad[i] = A[i] * (x[i] - C[i]);
+        }
+    }
+
+    /// `step_into` is `step` on a copy, bit for bit, over several steps, and leaves its
+    /// inputs as they were.
+    #[test]
+    fn adam_step_into_equals_step() {
+        let adam = Adam::new(0.05, 0.8, 0.95, 1e-6).unwrap();
+        let mut x = vec![0.3, -1.0, 2.0, 0.0, 5.0, -0.25, 1e-3, 7.0, 0.5];
+        let mut state = adam.init_state(x.len());
+        let (mut next, mut next_x) = (adam.init_state(0), Vec::new());
+        for step in 0..5 {
+            let grad: Vec<f64> = x
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v * (i as f64 - 3.0) + step as f64)
+                .collect();
+            let (before, before_state) = (x.clone(), state.clone());
+            adam.step_into(&state, &x, &grad, &mut next, &mut next_x);
+            assert_eq!((&x, &state), (&before, &before_state));
+            adam.step(&mut state, &mut x, &grad);
+            assert_eq!((&next_x, &next), (&x, &state));
         }
     }
 

@@ -293,6 +293,10 @@ struct MemberWork {
     d_log_std: Vec<f64>,
     /// The first non-finite entry of the θ gradient, if any.
     bad_theta: Option<(usize, f64)>,
+    /// The member's parameters and optimiser state after this step's joint-schedule update,
+    /// computed in the pass and swapped in only if the whole step is accepted.
+    next_params: Vec<f64>,
+    next_opt: AdamState,
 }
 
 /// The training-phase engine over a model, its data and its objects.
@@ -489,6 +493,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
             d_mean,
             d_log_std,
             bad_theta,
+            ..
         } = w;
         if batch.offsets.is_empty() {
             // First use: a defaulted batch has no sizes yet.
@@ -689,10 +694,25 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
                 members,
                 q_mean,
                 loaders,
+                theta_opt,
                 ..
             } = &mut *state;
+            // Under the joint schedule each member's θ update needs only its own gradient, so
+            // it is computed here, in the same parallel region as the pass.
+            let update_in_pass = self.config.train_theta && self.config.schedule == Schedule::Joint;
             loaders.par_iter_mut().enumerate().for_each(|(m, loader)| {
-                self.draw_and_pass(loader, &members[m], q_mean, &q_std, &mut lock(m));
+                let mut w = lock(m);
+                self.draw_and_pass(loader, &members[m], q_mean, &q_std, &mut w);
+                if update_in_pass && w.loss.is_finite() && w.bad_theta.is_none() {
+                    let w = &mut *w;
+                    self.config.theta_optimizer.step_into(
+                        &theta_opt[m],
+                        &members[m],
+                        &w.grads.params,
+                        &mut w.next_opt,
+                        &mut w.next_params,
+                    );
+                }
             });
         }
         let mut loss_sum = 0.0;
@@ -764,18 +784,11 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
             state.members = members;
             state.theta_opt = opts;
         } else if self.config.train_theta {
-            // Members are independent: updating them in parallel changes no result.
-            state
-                .theta_opt
-                .par_iter_mut()
-                .zip(state.members.par_iter_mut())
-                .enumerate()
-                .for_each(|(m, (opt, params))| {
-                    let w = lock(m);
-                    self.config
-                        .theta_optimizer
-                        .step(opt, params, &w.grads.params);
-                });
+            for m in 0..m_count {
+                let mut w = lock(m);
+                std::mem::swap(&mut state.members[m], &mut w.next_params);
+                std::mem::swap(&mut state.theta_opt[m], &mut w.next_opt);
+            }
         }
         if n_q > 0 {
             let mut q: Vec<f64> = state
