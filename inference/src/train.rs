@@ -283,7 +283,6 @@ struct MemberWork {
     /// The network inputs (z = μ + σ ⊙ ε) and the adjoint's results.
     batch: Batch,
     grads: BatchGrads,
-    z: Vec<f64>,
     /// Each row's outcome.
     ys: Vec<f64>,
     loss: f64,
@@ -487,7 +486,6 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
             eps,
             batch,
             grads,
-            z,
             ys,
             loss,
             d_mean,
@@ -501,25 +499,24 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         }
         batch.clear();
         ys.clear();
+        // Written straight into the batch's rows (this runs per sample, the network per batch).
         let mut eps_at = 0;
         for &t in batch_idx.iter() {
             let objs = self.data.objects_of(t);
+            let (globals, features) = (self.data.globals_of(t), self.data.features_of(t));
             ys.extend(std::iter::repeat_n(self.data.outcomes[t], s_count));
             for _ in 0..s_count {
-                z.clear();
+                batch.globals.extend_from_slice(globals);
+                batch.objects.extend_from_slice(features);
                 for &k in objs {
-                    for j in 0..d {
-                        let i = k * d + j;
-                        z.push(q_mean[i] + q_std[i] * eps[eps_at]);
-                        eps_at += 1;
-                    }
+                    let r = k * d..(k + 1) * d;
+                    let noise = &eps[eps_at..eps_at + d];
+                    let z = q_mean[r.clone()].iter().zip(&q_std[r]).zip(noise);
+                    batch.latents.extend(z.map(|((&m, &s), &e)| m + s * e));
+                    eps_at += d;
                 }
-                batch.push_objects(
-                    self.data.globals_of(t),
-                    self.data.features_of(t),
-                    z,
-                    objs.len(),
-                );
+                let end = batch.total_objects() + objs.len();
+                batch.offsets.push(end);
             }
         }
         let scale = self.data.len() as f64 / batch_idx.len() as f64 / s_count as f64;
@@ -538,20 +535,26 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         d_mean.resize(q_mean.len(), 0.0);
         d_log_std.clear();
         d_log_std.resize(q_mean.len(), 0.0);
-        let mut row_obj = 0; // object-row index into grads.latents
-        let mut eps_at = 0;
+        // Object rows of grads.latents and ε run in the same order.
+        let mut rows = grads
+            .latents
+            .chunks_exact(d.max(1))
+            .zip(eps.chunks_exact(d.max(1)));
         for &t in batch_idx.iter() {
             let objs = self.data.objects_of(t);
             for _ in 0..s_count {
                 for &k in objs {
-                    for j in 0..d {
-                        let i = k * d + j;
-                        let dz = grads.latents[row_obj * d + j];
-                        d_mean[i] += dz;
-                        d_log_std[i] += dz * q_std[i] * eps[eps_at];
-                        eps_at += 1;
+                    let Some((dz, noise)) = rows.next() else {
+                        break;
+                    };
+                    let r = k * d..(k + 1) * d;
+                    let targets = d_mean[r.clone()].iter_mut().zip(&mut d_log_std[r.clone()]);
+                    for (((dm, ds), &sd), (&dz, &e)) in
+                        targets.zip(&q_std[r]).zip(dz.iter().zip(noise))
+                    {
+                        *dm += dz;
+                        *ds += dz * sd * e;
                     }
-                    row_obj += 1;
                 }
             }
         }
