@@ -352,14 +352,34 @@ fn progress(show: bool, len: u64, what: &str) -> ProgressBar {
     bar
 }
 
-/// FNV-1a of a JSON string: the cache key of a training configuration.
-fn cache_key(tag: &str, json: &serde_json::Value, seed: u64) -> String {
-    let text = format!("{tag}|{json}|{seed}|v1");
+/// FNV-1a, 64 bits.
+fn fnv1a(bytes: &[u8]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in text.bytes() {
+    for &b in bytes {
         h ^= b as u64;
         h = h.wrapping_mul(0x0100_0000_01b3);
     }
+    h
+}
+
+/// This build's identity in cache keys: the package version and a fingerprint of the running
+/// executable, so that a training phase cached by another build (another release, or the same
+/// one with changed code) is recomputed rather than reused. If the executable cannot be read,
+/// the version alone.
+fn build_identity() -> &'static str {
+    static IDENTITY: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    IDENTITY.get_or_init(|| {
+        let version = env!("CARGO_PKG_VERSION");
+        match std::env::current_exe().and_then(std::fs::read) {
+            Ok(bytes) => format!("{version}+{:016x}", fnv1a(&bytes)),
+            Err(_) => version.to_string(),
+        }
+    })
+}
+
+/// The cache file name of a training configuration: FNV-1a of its JSON, seed and `build`.
+fn cache_key(tag: &str, json: &serde_json::Value, seed: u64, build: &str) -> String {
+    let h = fnv1a(format!("{tag}|{json}|{seed}|{build}|v1").as_bytes());
     format!("{tag}-{h:016x}.json")
 }
 
@@ -372,7 +392,7 @@ fn cached<T: Serialize + serde::de::DeserializeOwned>(
     seed: u64,
     build: impl FnOnce() -> Result<T, ReproduceError>,
 ) -> Result<T, ReproduceError> {
-    let path = cache.join(cache_key(tag, key, seed));
+    let path = cache.join(cache_key(tag, key, seed, build_identity()));
     if let Some(value) = std::fs::read_to_string(&path)
         .ok()
         .and_then(|text| serde_json::from_str(&text).ok())
@@ -816,4 +836,30 @@ fn stacking_run(
     result.falls = falls;
     result.executions = executions;
     Ok(result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cache_keys_separate_builds_settings_and_seeds() {
+        let settings = serde_json::json!({"epochs": 3});
+        let key = cache_key("throwing", &settings, 1, "0.1.0+00ab");
+        assert!(key.starts_with("throwing-") && key.ends_with(".json"));
+        assert_eq!(key, cache_key("throwing", &settings, 1, "0.1.0+00ab"));
+        assert_ne!(key, cache_key("throwing", &settings, 1, "0.1.0+00ac"));
+        assert_ne!(key, cache_key("throwing", &settings, 2, "0.1.0+00ab"));
+        let longer = serde_json::json!({"epochs": 4});
+        assert_ne!(key, cache_key("throwing", &longer, 1, "0.1.0+00ab"));
+    }
+
+    /// The identity changes with every byte of the executable, not only with the version.
+    #[test]
+    fn build_identity_fingerprints_the_executable() {
+        let exe = std::fs::read(std::env::current_exe().unwrap()).unwrap();
+        let expected = format!("{}+{:016x}", env!("CARGO_PKG_VERSION"), fnv1a(&exe));
+        assert_eq!(build_identity(), expected);
+        assert_ne!(fnv1a(b"ofm"), fnv1a(b"ofn"));
+    }
 }
