@@ -807,6 +807,22 @@ fn latent_grid_pass_equals_the_full_batch() {
                 "case {case} output {i}: {g} vs {w}"
             );
         }
+        // Then a grid that leaves slot 0 unused, on the scratch the call above filled: no
+        // term of the previous grid may leak into this one.
+        let slots = vec![vec![1], vec![], vec![1], vec![1], vec![]];
+        let grid = ofm_dsl::network::LatentGrid {
+            contexts: &contexts,
+            slots: &slots,
+            latents: &latents,
+        };
+        net.forward_batch(&p, &grid.to_batch(), &mut want);
+        net.forward_latent_grid(&p, &grid, &mut got);
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert!(
+                (g - w).abs() <= tol * w.abs().max(1.0),
+                "case {case}, slot 0 unused, output {i}: {g} vs {w}"
+            );
+        }
     }
 }
 

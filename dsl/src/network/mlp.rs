@@ -349,6 +349,7 @@ impl Mlp {
             })
             .collect();
         let zero_block = k + sums.len();
+        let adds_zero_block = latent_of.contains(&usize::MAX);
         latent_of
             .iter_mut()
             .filter(|b| **b == usize::MAX)
@@ -394,10 +395,19 @@ impl Mlp {
             for (row, &b) in terms.context.chunks_exact_mut(n_t).zip(bias) {
                 row.iter_mut().for_each(|v| *v += b);
             }
-            // Blocks left zero (every one, for a layer that reads no latents) add nothing.
+            // Blocks left zero (every one, for a layer that reads no latents) add nothing. The
+            // used slots' blocks are overwritten by their products below and the other slots'
+            // are never read, so only the summed blocks and the zero block (if some context
+            // adds it) are cleared.
             let block = m * n_z;
-            terms.latent.clear();
             terms.latent.resize((zero_block + 1) * block, T::ZERO);
+            if !reads_latents {
+                terms.latent.fill(T::ZERO);
+            } else if adds_zero_block {
+                terms.latent[k * block..].fill(T::ZERO);
+            } else {
+                terms.latent[k * block..zero_block * block].fill(T::ZERO);
+            }
             if reads_latents {
                 for slot in (0..k).filter(|&slot| used[slot]) {
                     kernel::gemm(
