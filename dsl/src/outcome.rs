@@ -405,7 +405,7 @@ fn gaussian_mixture_rows(scale: GaussianScale, members: &[&[f64]], ys: &[f64], o
                 };
             }
         }
-        for (l, out) in out.iter_mut().enumerate() {
+        for (l, out) in out.iter_mut().enumerate().take(len) {
             *out = if shift[l] == f64::NEG_INFINITY && !sum[l].is_nan() {
                 f64::NEG_INFINITY
             } else {
