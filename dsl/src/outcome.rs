@@ -301,6 +301,24 @@ impl Bernoulli {
 /// Rows per block of [`gaussian_mixture_rows`].
 const MIXTURE_BLOCK: usize = 16;
 
+/// Rows of `(μ, s)` pairs (at most `B`) as a block of `μ` and one of `s`, zero past the rows
+/// given. A whole block copies with fixed indices, which vectorise.
+#[inline(always)]
+fn split_pairs<const B: usize>(rows: &[f64]) -> ([f64; B], [f64; B]) {
+    let (mut mean, mut log_scale) = ([0.0; B], [0.0; B]);
+    let (pairs, _) = rows.as_chunks::<2>();
+    if let Ok(whole) = <&[[f64; 2]; B]>::try_from(pairs) {
+        for l in 0..B {
+            (mean[l], log_scale[l]) = (whole[l][0], whole[l][1]);
+        }
+    } else {
+        for (l, pair) in pairs.iter().enumerate() {
+            (mean[l], log_scale[l]) = (pair[0], pair[1]);
+        }
+    }
+    (mean, log_scale)
+}
+
 /// `Σ_r [−½u_r² − ln σ_r]` and each row's gradient for the heteroscedastic head (rows of
 /// `(μ, s)`, `σ = min_scale + e^s`), in blocks: compiled per instruction set, since the fused
 /// multiply–adds of [`exp_vectorisable`] are a library call on the baseline target.
@@ -312,14 +330,9 @@ fn heteroscedastic_rows(min_scale: f64, outputs: &[f64], ys: &[f64], grads: &mut
     for ((o, g), ys) in blocks.zip(ys.chunks(BLOCK)) {
         // Fixed-size blocks (the last padded with rows that add nothing), so that
         // the arithmetic loop has no bounds checks and vectorises.
-        let mut mean = [0.0; BLOCK];
-        let mut log_scale = [0.0; BLOCK];
+        let (mean, log_scale) = split_pairs::<BLOCK>(o);
         let mut y = [0.0; BLOCK];
-        for (r, &yr) in ys.iter().enumerate() {
-            mean[r] = o[2 * r];
-            log_scale[r] = o[2 * r + 1];
-            y[r] = yr;
-        }
+        y[..ys.len()].copy_from_slice(ys);
         let (mut d_mean, mut d_log_scale) = ([0.0; BLOCK], [0.0; BLOCK]);
         let (mut squares, mut sigmas) = ([0.0; BLOCK], [0.0; BLOCK]);
         for r in 0..BLOCK {
@@ -362,19 +375,8 @@ fn gaussian_mixture_rows(scale: GaussianScale, members: &[&[f64]], ys: &[f64], o
             let (mut mean, mut sigma) = ([0.0; B], [1.0; B]);
             match scale {
                 GaussianScale::Heteroscedastic { min_scale } => {
-                    let o = &member[start * 2..(start + len) * 2];
-                    let mut log_scale = [0.0; B];
-                    if let Ok(o) = <&[f64; 2 * B]>::try_from(o) {
-                        for l in 0..B {
-                            mean[l] = o[2 * l];
-                            log_scale[l] = o[2 * l + 1];
-                        }
-                    } else {
-                        for (l, o) in o.chunks_exact(2).enumerate() {
-                            mean[l] = o[0];
-                            log_scale[l] = o[1];
-                        }
-                    }
+                    let log_scale;
+                    (mean, log_scale) = split_pairs::<B>(&member[start * 2..(start + len) * 2]);
                     for l in 0..B {
                         sigma[l] = exp_vectorisable(log_scale[l]) + min_scale;
                     }

@@ -283,15 +283,8 @@ impl Optimizer for Adam {
         assert_lengths(params.len(), grad.len(), state.m.len());
         assert_lengths(params.len(), grad.len(), state.v.len());
         state.t += 1;
-        // t as f64 is exact up to 2^53 steps; powf once per step, not per parameter.
-        let t = state.t as f64;
-        let bc1 = 1.0 - self.beta1.powf(t);
-        let bc2 = 1.0 - self.beta2.powf(t);
-        // lr·(m/bc1)/(√(v/bc2) + eps) as (lr/bc1)·m/(√v·(1/√bc2) + eps), close to PyTorch's
-        // arrangement: one division per parameter instead of three (they dominate the update).
         adam_update(
-            (self.lr / bc1, self.beta1, self.beta2, self.eps),
-            bc2.sqrt().recip(),
+            self.constants(state.t),
             params,
             grad,
             (&mut state.m, &mut state.v),
@@ -318,35 +311,52 @@ impl Adam {
         assert_lengths(params.len(), grad.len(), state.v.len());
         let n = params.len();
         next.t = state.t + 1;
-        let t = next.t as f64;
-        let bc1 = 1.0 - self.beta1.powf(t);
-        let bc2 = 1.0 - self.beta2.powf(t);
         next_params.resize(n, 0.0);
         next.m.resize(n, 0.0);
         next.v.resize(n, 0.0);
         adam_update_into(
-            (self.lr / bc1, self.beta1, self.beta2, self.eps),
-            bc2.sqrt().recip(),
+            self.constants(next.t),
             (params, grad, &state.m, &state.v),
             (next_params, &mut next.m, &mut next.v),
         );
     }
+
+    /// The per-step constants of step `t` (counted from 1).
+    fn constants(&self, t: u64) -> StepConstants {
+        // t as f64 is exact up to 2^53 steps; powf once per step, not per parameter.
+        let t = t as f64;
+        let bc1 = 1.0 - self.beta1.powf(t);
+        let bc2 = 1.0 - self.beta2.powf(t);
+        StepConstants {
+            step_size: self.lr / bc1,
+            beta1: self.beta1,
+            beta2: self.beta2,
+            eps: self.eps,
+            inv_sqrt_bc2: bc2.sqrt().recip(),
+        }
+    }
 }
 
-/// [`adam_update`] out of place: the same arithmetic, reading the old values and writing the new.
-#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn adam_update_into(
-    (step_size, b1, b2, eps): (f64, f64, f64, f64),
+/// What one Adam step applies to every coordinate.
+#[derive(Clone, Copy, Debug)]
+struct StepConstants {
+    step_size: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
     inv_sqrt_bc2: f64,
-    (params, grad, m, v): (&[f64], &[f64], &[f64], &[f64]),
-    (next_params, next_m, next_v): (&mut [f64], &mut [f64], &mut [f64]),
-) {
-    let old = params.iter().zip(grad).zip(m).zip(v);
-    let new = next_params.iter_mut().zip(next_m).zip(next_v);
-    for ((((&p, &g), &m), &v), ((p_new, m_new), v_new)) in old.zip(new) {
-        *m_new = b1 * m + (1.0 - b1) * g;
-        *v_new = b2 * v + (1.0 - b2) * g * g;
-        *p_new = p - step_size * *m_new / (v_new.sqrt() * inv_sqrt_bc2 + eps);
+}
+
+impl StepConstants {
+    /// `(p, m, v)` after the step with gradient `g`. `lr·(m/bc1)/(√(v/bc2) + eps)` is computed as
+    /// `(lr/bc1)·m/(√v·(1/√bc2) + eps)`, close to PyTorch's arrangement: one division per
+    /// parameter instead of three (they dominate the update).
+    #[inline(always)]
+    fn coordinate(self, p: f64, g: f64, m: f64, v: f64) -> (f64, f64, f64) {
+        let m = self.beta1 * m + (1.0 - self.beta1) * g;
+        let v = self.beta2 * v + (1.0 - self.beta2) * g * g;
+        let p = p - self.step_size * m / (v.sqrt() * self.inv_sqrt_bc2 + self.eps);
+        (p, m, v)
     }
 }
 
@@ -354,16 +364,27 @@ fn adam_update_into(
 /// vectorise eight lanes wide under AVX-512) and picked at run time.
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 fn adam_update(
-    (step_size, b1, b2, eps): (f64, f64, f64, f64),
-    inv_sqrt_bc2: f64,
+    constants: StepConstants,
     params: &mut [f64],
     grad: &[f64],
     (m, v): (&mut [f64], &mut [f64]),
 ) {
     for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(m).zip(v) {
-        *m = b1 * *m + (1.0 - b1) * g;
-        *v = b2 * *v + (1.0 - b2) * g * g;
-        *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
+        (*p, *m, *v) = constants.coordinate(*p, g, *m, *v);
+    }
+}
+
+/// [`adam_update`] out of place: reads the old values and writes the new.
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn adam_update_into(
+    constants: StepConstants,
+    (params, grad, m, v): (&[f64], &[f64], &[f64], &[f64]),
+    (next_params, next_m, next_v): (&mut [f64], &mut [f64], &mut [f64]),
+) {
+    let old = params.iter().zip(grad).zip(m).zip(v);
+    let new = next_params.iter_mut().zip(next_m).zip(next_v);
+    for ((((&p, &g), &m), &v), ((p_new, m_new), v_new)) in old.zip(new) {
+        (*p_new, *m_new, *v_new) = constants.coordinate(p, g, m, v);
     }
 }
 
