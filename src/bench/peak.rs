@@ -91,39 +91,123 @@ fn macs_per_grid_pair() -> usize {
     widths.windows(2).map(|w| w[0] * w[1]).sum()
 }
 
+/// Multiply–add rates (GFLOP/s) measured on this machine now.
+#[derive(Clone, Copy, Debug)]
+pub struct Peak {
+    pub per_thread: f64,
+    pub per_thread_f32: f64,
+    pub all_threads: f64,
+    pub all_threads_f32: f64,
+}
+
+impl Peak {
+    /// Measures one thread, then every thread of the pool at once (so that shared clocks and
+    /// caches are loaded as in the benchmarks); about a second.
+    pub fn measure() -> Self {
+        let (per_thread, per_thread_f32) = gflops_per_thread();
+        let rates = rayon::broadcast(|_| gflops_per_thread());
+        Peak {
+            per_thread,
+            per_thread_f32,
+            all_threads: rates.iter().map(|r| r.0).sum(),
+            all_threads_f32: rates.iter().map(|r| r.1).sum(),
+        }
+    }
+}
+
+/// FLOPs (2 per multiply–add) of `bench train-step`'s step: a forward pass, the weight gradient
+/// and the input gradient (each one multiply–add per weight) for 10 members × 16 data × 10
+/// latent samples.
+fn train_step_flops() -> f64 {
+    (2 * 3 * macs_per_forward() * 10 * 16 * 10) as f64
+}
+
+/// FLOPs of `bench smc-update`'s update as ofm computes it (the latent-grid pass): 1000
+/// particles × 10 members × (1 new observation + a move over all 21).
+fn smc_update_grid_flops() -> f64 {
+    (2 * macs_per_grid_pair() * 1000 * 10 * (1 + 21)) as f64
+}
+
+/// The time (ms) of `flops` at `gflops`.
+fn floor_ms(flops: f64, gflops: f64) -> f64 {
+    flops / (gflops * 1e9) * 1e3
+}
+
+/// An engine benchmark that reports its arithmetic floor.
+#[derive(Clone, Copy, Debug)]
+pub enum Workload {
+    TrainStep,
+    SmcUpdate,
+}
+
+impl Workload {
+    /// FLOPs of the computation as ofm runs it.
+    fn flops(self) -> f64 {
+        match self {
+            Workload::TrainStep => train_step_flops(),
+            Workload::SmcUpdate => smc_update_grid_flops(),
+        }
+    }
+
+    /// Runs `timed` (which returns its ms) between two measurements of this machine's `f32`
+    /// peak and reports the time against the floor the workload's FLOPs put under it at their
+    /// mean: unlike the milliseconds, a figure that does not move with this virtual machine's
+    /// speed from one run to the next.
+    pub fn against_f32_floor(self, timed: impl FnOnce() -> f64) -> Value {
+        let before = Peak::measure().all_threads_f32;
+        let ms = timed();
+        let after = Peak::measure().all_threads_f32;
+        let floor = floor_ms(self.flops(), (before + after) / 2.0);
+        json!({
+            "f32_floor_ms": floor,
+            "times_f32_floor": ms / floor,
+            "gflops_f32_all_threads_before": before,
+            "gflops_f32_all_threads_after": after,
+        })
+    }
+}
+
 /// `{"gflops_per_thread", "gflops_all_threads", "train_step_floor_ms", "smc_update_floor_ms", …}`.
 pub fn bench_peak() -> Value {
-    let (per_thread, per_thread_f32) = gflops_per_thread();
-    let threads = rayon::current_num_threads();
-    // Every thread of the pool at once, so that shared clocks and caches are loaded as in the
-    // benchmarks.
-    let rates = rayon::broadcast(|_| gflops_per_thread());
-    let all: f64 = rates.iter().map(|r| r.0).sum();
-    let all_f32: f64 = rates.iter().map(|r| r.1).sum();
+    let peak = Peak::measure();
     let forward = macs_per_forward();
     let grid_pair = macs_per_grid_pair();
-    // A training sample costs a forward pass, the weight gradient and the input gradient
-    // (each one multiply–add per weight); the step has 10 members × 16 data × 10 latent samples.
-    let train_flops = (2 * 3 * forward * 10 * 16 * 10) as f64;
-    // The SMC update: 1000 particles × 10 members × (1 new observation + a move over all 21).
+    let train_flops = train_step_flops();
+    // The plain SMC update: every forward pass in full.
     let smc_flops = (2 * forward * 1000 * 10 * (1 + 21)) as f64;
-    // The same update as ofm computes it (the grid pass, in f32 for the throwing program).
-    let smc_grid_flops = (2 * grid_pair * 1000 * 10 * (1 + 21)) as f64;
+    let smc_grid_flops = smc_update_grid_flops();
     json!({
-        "gflops_per_thread": per_thread,
-        "gflops_all_threads": all,
-        "gflops_f32_per_thread": per_thread_f32,
-        "gflops_f32_all_threads": all_f32,
-        "threads": threads,
+        "gflops_per_thread": peak.per_thread,
+        "gflops_all_threads": peak.all_threads,
+        "gflops_f32_per_thread": peak.per_thread_f32,
+        "gflops_f32_all_threads": peak.all_threads_f32,
+        "threads": rayon::current_num_threads(),
         "throwing_forward_macs": forward,
         "train_step_mflop": train_flops * 1e-6,
-        "train_step_floor_ms": train_flops / (all * 1e9) * 1e3,
+        "train_step_floor_ms": floor_ms(train_flops, peak.all_threads),
         // The throwing model program trains in f32 (`Mlp::gradient_precision`).
-        "train_step_f32_floor_ms": train_flops / (all_f32 * 1e9) * 1e3,
+        "train_step_f32_floor_ms": floor_ms(train_flops, peak.all_threads_f32),
         "smc_update_mflop": smc_flops * 1e-6,
-        "smc_update_floor_ms": smc_flops / (all * 1e9) * 1e3,
+        "smc_update_floor_ms": floor_ms(smc_flops, peak.all_threads),
         "smc_grid_pair_macs": grid_pair,
         "smc_update_grid_mflop": smc_grid_flops * 1e-6,
-        "smc_update_grid_f32_floor_ms": smc_grid_flops / (all_f32 * 1e9) * 1e3,
+        "smc_update_grid_f32_floor_ms": floor_ms(smc_grid_flops, peak.all_threads_f32),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The FLOP counts behind the floors: the step (1348 multiply–adds per forward pass,
+    /// three passes' worth per sample, 1600 samples) and the grid pass's 1152 per pair over
+    /// 220,000 pairs.
+    #[test]
+    fn floors_count_the_benchmarked_arithmetic() {
+        assert_eq!(macs_per_forward(), 1348);
+        assert_eq!(macs_per_grid_pair(), 1152);
+        assert_eq!(Workload::TrainStep.flops(), 12_940_800.0);
+        assert_eq!(Workload::SmcUpdate.flops(), 506_880_000.0);
+        assert_eq!(floor_ms(1e9, 100.0), 10.0);
+    }
 }

@@ -1,6 +1,7 @@
 //! `ofm bench smc-update`: one SMC update under the throwing ensemble.
 
 use super::median_time;
+use super::peak::Workload;
 use super::train::{synthetic_throws, throwing_model};
 use ofm_inference::ensemble_target::EnsembleTarget;
 use ofm_inference::smc::{DiagonalGaussian, Ibis, MoveConfig};
@@ -8,7 +9,9 @@ use serde_json::{Value, json};
 
 /// `{"ms_per_update": …}`: 1000 particles, the 10-member throwing ensemble, 20 past
 /// observations; the update reweights by the 21st, resamples (forced, threshold 1) and applies
-/// one random-walk MH move whose target is prior × likelihood of all 21 observations.
+/// one random-walk MH move whose target is prior × likelihood of all 21 observations; with the
+/// update's `f32` floor measured around it (`times_f32_floor`, see
+/// [`Workload::against_f32_floor`](super::peak::Workload::against_f32_floor)).
 pub fn bench_smc_update() -> Value {
     let model = throwing_model();
     let mut data = synthetic_throws(21, 1, 2);
@@ -25,16 +28,19 @@ pub fn bench_smc_update() -> Value {
         ibis.update(&mut state, &target).expect("update");
     }
     let after_20 = state.clone();
-    let seconds = median_time(|| {
-        let mut s = after_20.clone();
-        ibis.update(&mut s, &target).expect("update");
-        std::hint::black_box(&s);
+    let mut ms = 0.0;
+    let mut report = Workload::SmcUpdate.against_f32_floor(|| {
+        ms = median_time(|| {
+            let mut s = after_20.clone();
+            ibis.update(&mut s, &target).expect("update");
+            std::hint::black_box(&s);
+        }) * 1e3;
+        ms
     });
-    json!({
-        "ms_per_update": seconds * 1e3,
-        "particles": 1000,
-        "members": 10,
-        "history": 20,
-        "threads": rayon::current_num_threads(),
-    })
+    report["ms_per_update"] = json!(ms);
+    report["particles"] = json!(1000);
+    report["members"] = json!(10);
+    report["history"] = json!(20);
+    report["threads"] = json!(rayon::current_num_threads());
+    report
 }

@@ -1,6 +1,7 @@
 //! `ofm bench train-step`: one joint training step of the throwing model.
 
 use super::median_time;
+use super::peak::Workload;
 use ofm_dsl::prelude::*;
 use ofm_inference::engine::Engine;
 use ofm_inference::train::{TrainConfig, TrainEngine};
@@ -28,20 +29,24 @@ pub fn synthetic_throws(n: usize, objects: usize, seed: u64) -> Vec<Transition> 
 }
 
 /// `{"ms_per_step": …}` for exactly the step: 10 members × batch 16 × 10 latent samples,
-/// 20 objects, 1000 data points, Adam on θ and on q(Z), on the global rayon pool.
+/// 20 objects, 1000 data points, Adam on θ and on q(Z), on the global rayon pool; with the
+/// step's `f32` floor measured around it (`times_f32_floor`, see [`Workload::against_f32_floor`](super::peak::Workload::against_f32_floor)).
 pub fn bench_train_step() -> Value {
     let model = throwing_model();
     let data = synthetic_throws(1000, 20, 1);
     let engine = TrainEngine::new(&model, &data, 20, TrainConfig::default()).expect("valid engine");
     let mut state = engine.init_state();
-    let seconds = median_time(|| {
-        engine.step(&mut state).expect("finite step");
+    let mut ms = 0.0;
+    let mut report = Workload::TrainStep.against_f32_floor(|| {
+        ms = median_time(|| {
+            engine.step(&mut state).expect("finite step");
+        }) * 1e3;
+        ms
     });
-    json!({
-        "ms_per_step": seconds * 1e3,
-        "members": 10,
-        "batch_per_member": 16,
-        "latent_samples": 10,
-        "threads": rayon::current_num_threads(),
-    })
+    report["ms_per_step"] = json!(ms);
+    report["members"] = json!(10);
+    report["batch_per_member"] = json!(16);
+    report["latent_samples"] = json!(10);
+    report["threads"] = json!(rayon::current_num_threads());
+    report
 }
