@@ -638,14 +638,26 @@ impl<T: Real> Dots<'_, T> {
             for (t, f) in flat.iter_mut().enumerate() {
                 *f = acc[t / NR][t % NR];
             }
-            let sums = tree.sums(simd, flat);
-            for i in 0..MR {
-                for j in 0..NR.min(n - j0) {
-                    let mut s = sums[i * NR + j];
-                    for p in whole * lanes..k {
-                        s = a[(i0 + i) * k + p].mul_add(b[rj[j] * k + p], s);
+            let mut sums = tree.sums(simd, flat);
+            // The terms past the whole vectors, in order after them; none when `k` is a
+            // multiple of the lanes (a batch of 160), and then no loop is entered, since one
+            // compiled per block (vectorised across its sixteen dots) cost as much as the
+            // reduction.
+            let tail = whole * lanes..k;
+            if !tail.is_empty() {
+                for (t, s) in sums.iter_mut().enumerate() {
+                    let (row, col) = (i0 + t / NR, rj[t % NR]);
+                    let a_tail = &a[row * k + tail.start..row * k + k];
+                    let b_tail = &b[col * k + tail.start..col * k + k];
+                    for (&x, &y) in a_tail.iter().zip(b_tail) {
+                        *s = x.mul_add(y, *s);
                     }
-                    self.c[(i0 + i) * self.ldc + j0 + j] += s;
+                }
+            }
+            for i in 0..MR {
+                let c_row = &mut self.c[(i0 + i) * self.ldc + j0..];
+                for (c, &s) in c_row.iter_mut().zip(&sums[i * NR..]).take(NR.min(n - j0)) {
+                    *c += s;
                 }
             }
         }
@@ -737,14 +749,39 @@ impl<T: Real, S: Simd> SumTree<T, S> {
                 }
             }
         }
-        let bits = lanes.trailing_zeros();
+        // Constant tables, so that the permutation compiles to moves (computed indices became
+        // a gather as slow as the whole reduction).
+        let order = match lanes {
+            2 => &const { bit_reversed_lanes(2) },
+            4 => &const { bit_reversed_lanes(4) },
+            8 => &const { bit_reversed_lanes(8) },
+            16 => &const { bit_reversed_lanes(16) },
+            _ => &const { bit_reversed_lanes(1) },
+        };
         let mut sums = [T::ZERO; DOTS];
-        for (t, s) in sums.iter_mut().enumerate() {
-            let r = t % lanes;
-            *s = out[t - r + (r.reverse_bits() >> (usize::BITS - bits))];
+        for (s, &t) in sums.iter_mut().zip(order) {
+            *s = out[t];
         }
         sums
     }
+}
+
+/// Where [`SumTree::sums`] finds sum `t` among the tree's outputs for vectors of `lanes` lanes:
+/// within each group of `lanes` sums, at the bit-reversed position.
+const fn bit_reversed_lanes(lanes: usize) -> [usize; DOTS] {
+    let bits = lanes.trailing_zeros();
+    let mut order = [0; DOTS];
+    let mut t = 0;
+    while t < DOTS {
+        let r = t % lanes;
+        order[t] = if bits == 0 {
+            t
+        } else {
+            t - r + (r.reverse_bits() >> (usize::BITS - bits))
+        };
+        t += 1;
+    }
+    order
 }
 
 #[cfg(test)]
