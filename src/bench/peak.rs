@@ -149,21 +149,23 @@ impl Workload {
         }
     }
 
-    /// Runs `timed` (which returns its ms) between two measurements of this machine's `f32`
-    /// peak and reports the time against the floor the workload's FLOPs put under it at their
-    /// mean: unlike the milliseconds, a figure that does not move with this virtual machine's
-    /// speed from one run to the next.
-    pub fn against_f32_floor(self, timed: impl FnOnce() -> f64) -> Value {
+    /// Runs `timed` (which returns its ms, reported under `key`) between two measurements of
+    /// this machine's `f32` peak, and reports the time against the floor the workload's FLOPs
+    /// put under it at their mean: a figure that moves less than the milliseconds with this
+    /// virtual machine's speed (the peak loop does not feel every slowdown the benchmarks do).
+    pub fn timed_against_f32_floor(self, key: &str, timed: impl FnOnce() -> f64) -> Value {
         let before = Peak::measure().all_threads_f32;
         let ms = timed();
         let after = Peak::measure().all_threads_f32;
         let floor = floor_ms(self.flops(), (before + after) / 2.0);
-        json!({
+        let mut report = json!({
             "f32_floor_ms": floor,
             "times_f32_floor": ms / floor,
             "gflops_f32_all_threads_before": before,
             "gflops_f32_all_threads_after": after,
-        })
+        });
+        report[key] = json!(ms);
+        report
     }
 }
 

@@ -11,7 +11,7 @@ use serde_json::{Value, json};
 /// observations; the update reweights by the 21st, resamples (forced, threshold 1) and applies
 /// one random-walk MH move whose target is prior × likelihood of all 21 observations; with the
 /// update's `f32` floor measured around it (`times_f32_floor`, see
-/// [`Workload::against_f32_floor`](super::peak::Workload::against_f32_floor)).
+/// [`Workload::timed_against_f32_floor`](super::peak::Workload::timed_against_f32_floor)).
 pub fn bench_smc_update() -> Value {
     let model = throwing_model();
     let mut data = synthetic_throws(21, 1, 2);
@@ -28,16 +28,13 @@ pub fn bench_smc_update() -> Value {
         ibis.update(&mut state, &target).expect("update");
     }
     let after_20 = state.clone();
-    let mut ms = 0.0;
-    let mut report = Workload::SmcUpdate.against_f32_floor(|| {
-        ms = median_time(|| {
+    let mut report = Workload::SmcUpdate.timed_against_f32_floor("ms_per_update", || {
+        median_time(|| {
             let mut s = after_20.clone();
             ibis.update(&mut s, &target).expect("update");
             std::hint::black_box(&s);
-        }) * 1e3;
-        ms
+        }) * 1e3
     });
-    report["ms_per_update"] = json!(ms);
     report["particles"] = json!(1000);
     report["members"] = json!(10);
     report["history"] = json!(20);

@@ -30,20 +30,18 @@ pub fn synthetic_throws(n: usize, objects: usize, seed: u64) -> Vec<Transition> 
 
 /// `{"ms_per_step": …}` for exactly the step: 10 members × batch 16 × 10 latent samples,
 /// 20 objects, 1000 data points, Adam on θ and on q(Z), on the global rayon pool; with the
-/// step's `f32` floor measured around it (`times_f32_floor`, see [`Workload::against_f32_floor`](super::peak::Workload::against_f32_floor)).
+/// step's `f32` floor measured around it (`times_f32_floor`, see
+/// [`Workload::timed_against_f32_floor`]).
 pub fn bench_train_step() -> Value {
     let model = throwing_model();
     let data = synthetic_throws(1000, 20, 1);
     let engine = TrainEngine::new(&model, &data, 20, TrainConfig::default()).expect("valid engine");
     let mut state = engine.init_state();
-    let mut ms = 0.0;
-    let mut report = Workload::TrainStep.against_f32_floor(|| {
-        ms = median_time(|| {
+    let mut report = Workload::TrainStep.timed_against_f32_floor("ms_per_step", || {
+        median_time(|| {
             engine.step(&mut state).expect("finite step");
-        }) * 1e3;
-        ms
+        }) * 1e3
     });
-    report["ms_per_step"] = json!(ms);
     report["members"] = json!(10);
     report["batch_per_member"] = json!(16);
     report["latent_samples"] = json!(10);

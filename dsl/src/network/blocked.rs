@@ -639,10 +639,7 @@ impl<T: Real> Dots<'_, T> {
                 *f = acc[t / NR][t % NR];
             }
             let mut sums = tree.sums(simd, flat);
-            // The terms past the whole vectors, in order after them; none when `k` is a
-            // multiple of the lanes (a batch of 160), and then no loop is entered, since one
-            // compiled per block (vectorised across its sixteen dots) cost as much as the
-            // reduction.
+            // The terms past the whole vectors, in order after them (none for a batch of 160).
             let tail = whole * lanes..k;
             if !tail.is_empty() {
                 for (t, s) in sums.iter_mut().enumerate() {
