@@ -752,8 +752,7 @@ impl<T: Real, S: Simd> SumTree<T, S> {
             2 => &const { bit_reversed_lanes(2) },
             4 => &const { bit_reversed_lanes(4) },
             8 => &const { bit_reversed_lanes(8) },
-            16 => &const { bit_reversed_lanes(16) },
-            _ => &const { bit_reversed_lanes(1) },
+            _ => &const { bit_reversed_lanes(16) },
         };
         let mut sums = [T::ZERO; DOTS];
         for (s, &t) in sums.iter_mut().zip(order) {
@@ -763,19 +762,16 @@ impl<T: Real, S: Simd> SumTree<T, S> {
     }
 }
 
-/// Where [`SumTree::sums`] finds sum `t` among the tree's outputs for vectors of `lanes` lanes:
-/// within each group of `lanes` sums, at the bit-reversed position.
+/// Where [`SumTree::sums`] finds sum `t` among the tree's outputs for vectors of `lanes` lanes
+/// (a power of two from 2 to 16): within each group of `lanes` sums, at the bit-reversed
+/// position.
 const fn bit_reversed_lanes(lanes: usize) -> [usize; DOTS] {
     let bits = lanes.trailing_zeros();
     let mut order = [0; DOTS];
     let mut t = 0;
     while t < DOTS {
         let r = t % lanes;
-        order[t] = if bits == 0 {
-            t
-        } else {
-            t - r + (r.reverse_bits() >> (usize::BITS - bits))
-        };
+        order[t] = t - r + (r.reverse_bits() >> (usize::BITS - bits));
         t += 1;
     }
     order
