@@ -4,8 +4,9 @@
 //! A training step multiplies matrices of a few dozen rows by a few hundred columns (a member's
 //! minibatch × latent samples). At that size copying the operands into panels, as a packing
 //! GEMM does, costs about as much as the product, so these kernels read the operands where they
-//! lie (only a B too large for L1, reused by many row blocks, is copied panel by panel) and
-//! keep every partial sum of a block in registers.
+//! lie (only a B too large for L1, reused by many row blocks, is copied panel by panel, and the
+//! weight gradient transposes its B a vector of rows at a time, in registers) and keep every
+//! partial sum of a block in registers.
 
 use super::kernel::{Real, Strided};
 use pulp::{Arch, Simd, WithSimd};
@@ -545,12 +546,16 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
 }
 
 /// `C += A·Bᵀ` with `A` `m × k`, `B` `n × k` (both contiguous) and `C` `m × n` with row stride
-/// `ldc`: dot products over `k` (the batch, in the weight gradient `dW += dZ·Xᵀ`), sixteen at a
-/// time (4 × 4, or 2 × 8 and 1 × 16 for the last rows), one vector accumulator each.
+/// `ldc`: sums over `k` (the batch, in the weight gradient `dW += dZ·Xᵀ`).
 ///
-/// Lane `l` sums the terms `p ≡ l` (mod lanes) in order, and the lanes are then added in a
-/// fixed tree, so results are deterministic on a machine but may differ in rounding between
-/// vector widths.
+/// With at least [`OUTER_MIN_ROWS`] rows, the columns that fill whole vectors are outer
+/// products: B is transposed a lanes × lanes block at a time in registers, and each element
+/// accumulates from `C` over `p = 0, 1, …` in order with fused multiply–adds, the vectors
+/// running across columns. The remaining columns (all of them, for fewer rows) are dot products,
+/// sixteen at a time (4 × 4, 8 × 2 for one or two columns, or 2 × 8 and 1 × 16 for the last
+/// rows): lane `l` sums the terms `p ≡ l` (mod lanes) in order, the lanes are added in a fixed
+/// tree, and the sum is added to `C`. Results are deterministic on a machine but may differ in
+/// rounding between vector widths.
 pub(crate) fn gemm_abt<T: Real>(
     m: usize,
     n: usize,
@@ -588,31 +593,134 @@ struct Dots<'a, T> {
 /// Dot products one block of [`gemm_abt`] holds.
 const DOTS: usize = 16;
 
+/// Rows from which [`gemm_abt`] transposes B for outer products: a transposed block serves
+/// every row, and for few rows its shuffles would cost about as much as the dot products'
+/// reductions they replace.
+const OUTER_MIN_ROWS: usize = 8;
+
+/// Most elements of the buffer (one per call) holding a transposed panel of B, a vector of
+/// columns by as many terms as fit: 16 KiB of `f32`, within L1 beside A's rows.
+const PANEL_ELEMENTS: usize = 4096;
+
 impl<T: Real> WithSimd for Dots<'_, T> {
     type Output = ();
 
     #[inline(always)]
     fn with_simd<S: Simd>(mut self, simd: S) {
-        let tree = SumTree::new(simd);
+        let tree = LaneTree::new(simd);
+        let lanes = T::lanes::<S>();
+        let wide = if self.m >= OUTER_MIN_ROWS && lanes.is_power_of_two() && lanes <= DOTS {
+            self.n / lanes * lanes
+        } else {
+            0
+        };
+        if wide > 0 {
+            let mut panel = vec![T::ZERO; self.k.min(PANEL_ELEMENTS / lanes) * lanes];
+            for j0 in (0..wide).step_by(lanes) {
+                self.outer_panel(simd, &tree, j0, &mut panel);
+            }
+        }
+        if wide == self.n {
+            return;
+        }
         let mut i0 = 0;
         while i0 < self.m {
-            i0 += match self.m - i0 {
-                1 => self.rows::<S, 1, 16>(simd, &tree, i0),
-                2 | 3 => self.rows::<S, 2, 8>(simd, &tree, i0),
-                _ => self.rows::<S, 4, 4>(simd, &tree, i0),
+            i0 += match (self.m - i0, self.n - wide) {
+                (1, _) => self.rows::<S, 1, 16>(simd, &tree, i0, wide),
+                (8.., 1 | 2) => self.rows::<S, 8, 2>(simd, &tree, i0, wide),
+                (2 | 3, _) => self.rows::<S, 2, 8>(simd, &tree, i0, wide),
+                _ => self.rows::<S, 4, 4>(simd, &tree, i0, wide),
             };
         }
     }
 }
 
 impl<T: Real> Dots<'_, T> {
-    /// Rows `i0..i0 + MR` of `C`, `NR` columns at a time (`MR · NR` = [`DOTS`]); returns `MR`.
+    /// Columns `j0..j0 + lanes` of `C` by outer products, over chunks of the terms whose
+    /// transposed B fits the panel buffer.
+    #[inline(always)]
+    fn outer_panel<S: Simd>(&mut self, simd: S, tree: &LaneTree<T, S>, j0: usize, panel: &mut [T]) {
+        let Dots { m, k, b, .. } = *self;
+        let lanes = T::lanes::<S>();
+        let chunk = panel.len() / lanes;
+        for p0 in (0..k).step_by(chunk) {
+            let terms = chunk.min(k - p0);
+            // Row `q` of the panel is column `p0 + q` of B's rows `j0..j0 + lanes`.
+            let whole = terms / lanes * lanes;
+            for q0 in (0..whole).step_by(lanes) {
+                let mut v = [T::splat(simd, T::ZERO); DOTS];
+                for (r, v) in v.iter_mut().enumerate().take(lanes) {
+                    let start = (j0 + r) * k + p0 + q0;
+                    *v = T::vectors::<S>(&b[start..start + lanes]).0[0];
+                }
+                tree.transpose(simd, &mut v);
+                let (rows, _) = T::vectors_mut::<S>(&mut panel[q0 * lanes..(q0 + lanes) * lanes]);
+                rows.copy_from_slice(&v[..lanes]);
+            }
+            for q in whole..terms {
+                for r in 0..lanes {
+                    panel[q * lanes + r] = b[(j0 + r) * k + p0 + q];
+                }
+            }
+            let panel = &panel[..terms * lanes];
+            let mut i0 = 0;
+            while i0 < m {
+                i0 += match m - i0 {
+                    16.. => self.outer_rows::<S, 16>(simd, i0, j0, p0, panel),
+                    8.. => self.outer_rows::<S, 8>(simd, i0, j0, p0, panel),
+                    4.. => self.outer_rows::<S, 4>(simd, i0, j0, p0, panel),
+                    2.. => self.outer_rows::<S, 2>(simd, i0, j0, p0, panel),
+                    _ => self.outer_rows::<S, 1>(simd, i0, j0, p0, panel),
+                };
+            }
+        }
+    }
+
+    /// Rows `i0..i0 + R` of the panel's columns `j0..j0 + lanes`, accumulated over its terms
+    /// `p0..`; returns `R`.
+    #[inline(always)]
+    fn outer_rows<S: Simd, const R: usize>(
+        &mut self,
+        simd: S,
+        i0: usize,
+        j0: usize,
+        p0: usize,
+        panel: &[T],
+    ) -> usize {
+        let Dots { k, a, ldc, .. } = *self;
+        let lanes = T::lanes::<S>();
+        let mut acc = [T::splat(simd, T::ZERO); R];
+        for (i, v) in acc.iter_mut().enumerate() {
+            let start = (i0 + i) * ldc + j0;
+            *v = T::vectors::<S>(&self.c[start..start + lanes]).0[0];
+        }
+        let (columns, _) = T::vectors::<S>(panel);
+        let terms = columns.len();
+        let a_rows: [&[T]; R] = std::array::from_fn(|i| {
+            let start = (i0 + i) * k + p0;
+            &a[start..start + terms]
+        });
+        for (q, &x) in columns.iter().enumerate() {
+            for (v, row) in acc.iter_mut().zip(&a_rows) {
+                *v = T::fma(simd, T::splat(simd, row[q]), x, *v);
+            }
+        }
+        for (i, v) in acc.iter().enumerate() {
+            let start = (i0 + i) * ldc + j0;
+            T::vectors_mut::<S>(&mut self.c[start..start + lanes]).0[0] = *v;
+        }
+        R
+    }
+
+    /// Rows `i0..i0 + MR` of `C` by dot products, `NR` columns at a time from column `j_start`
+    /// (`MR · NR` = [`DOTS`]); returns `MR`.
     #[inline(always)]
     fn rows<S: Simd, const MR: usize, const NR: usize>(
         &mut self,
         simd: S,
-        tree: &SumTree<T, S>,
+        tree: &LaneTree<T, S>,
         i0: usize,
+        j_start: usize,
     ) -> usize {
         let Dots { n, k, a, b, .. } = *self;
         let lanes = T::lanes::<S>();
@@ -620,7 +728,7 @@ impl<T: Real> Dots<'_, T> {
         let zero = T::splat(simd, T::ZERO);
         let av: [&[T::Vector<S>]; MR] =
             std::array::from_fn(|i| T::vectors::<S>(&a[(i0 + i) * k..(i0 + i + 1) * k]).0);
-        for j0 in (0..n).step_by(NR) {
+        for j0 in (j_start..n).step_by(NR) {
             // A partial block repeats its last column and stores only the valid ones.
             let rj: [usize; NR] = std::array::from_fn(|j| (j0 + j).min(n - 1));
             let bv: [&[T::Vector<S>]; NR] =
@@ -662,16 +770,18 @@ impl<T: Real> Dots<'_, T> {
     }
 }
 
-/// The lane sums of [`DOTS`] vectors by a transposing tree: each level adds the upper half of
-/// every vector's unsummed span onto its lower half and merges each pair of vectors into one,
-/// so sixteen sums cost fifteen merges instead of sixteen horizontal reductions.
-struct SumTree<T: Real, S: Simd> {
+/// Lane exchanges over [`DOTS`] vectors by levels of rotations and selections: the lane sums
+/// of sixteen vectors by a transposing tree (each level adds the upper half of every vector's
+/// unsummed span onto its lower half and merges each pair of vectors into one, so sixteen sums
+/// cost fifteen merges instead of sixteen horizontal reductions), and a lanes × lanes block
+/// transpose.
+struct LaneTree<T: Real, S: Simd> {
     /// `keep_first[l]` is positive in the lanes that level `l` takes from the first vector
     /// of a pair (`j mod 2h < h` for the level's half-span `h`), negative elsewhere.
     keep_first: [T::Vector<S>; 4],
 }
 
-impl<T: Real, S: Simd> SumTree<T, S> {
+impl<T: Real, S: Simd> LaneTree<T, S> {
     #[inline(always)]
     fn new(simd: S) -> Self {
         let lanes = T::lanes::<S>();
@@ -685,7 +795,38 @@ impl<T: Real, S: Simd> SumTree<T, S> {
                 [] => T::splat(simd, T::ONE),
             }
         });
-        SumTree { keep_first }
+        LaneTree { keep_first }
+    }
+
+    /// `v[..lanes]` transposed as a lanes × lanes block whose row `r` is `v[r]` (lanes a power
+    /// of two): level `l` swaps bit `h = lanes >> (l + 1)` between row and lane, exchanging the
+    /// off-diagonal halves of every pair of rows `h` apart — `lanes · log2(lanes)` rotations
+    /// and selections for the block, where loading each column would be a gather.
+    #[inline(always)]
+    fn transpose(&self, simd: S, v: &mut [T::Vector<S>; DOTS]) {
+        let lanes = T::lanes::<S>();
+        debug_assert!(lanes.is_power_of_two() && lanes <= DOTS);
+        for (level, &keep_first) in self.keep_first.iter().enumerate() {
+            let half = lanes >> (level + 1);
+            if half == 0 {
+                break;
+            }
+            // The rows with bit h clear, in runs of h.
+            for run in (0..lanes).step_by(2 * half) {
+                for r in run..run + half {
+                    let (x, y) = (v[r], v[r + half]);
+                    // Row r keeps its lanes with bit h clear and takes row r + h's from h
+                    // lanes down; row r + h takes row r's lanes with bit h set, h lanes up.
+                    v[r] = T::select_positive(simd, keep_first, x, T::rotate_up(simd, y, half));
+                    v[r + half] = T::select_positive(
+                        simd,
+                        keep_first,
+                        T::rotate_up(simd, x, lanes - half),
+                        y,
+                    );
+                }
+            }
+        }
     }
 
     /// Level `level` (half-span `lanes >> (level + 1)`) on `v`, pairs `(2s, 2s + 1)` into `s`.
@@ -762,7 +903,7 @@ impl<T: Real, S: Simd> SumTree<T, S> {
     }
 }
 
-/// Where [`SumTree::sums`] finds sum `t` among the tree's outputs for vectors of `lanes` lanes
+/// Where [`LaneTree::sums`] finds sum `t` among the tree's outputs for vectors of `lanes` lanes
 /// (a power of two from 2 to 16): within each group of `lanes` sums, at the bit-reversed
 /// position.
 const fn bit_reversed_lanes(lanes: usize) -> [usize; DOTS] {
@@ -952,10 +1093,25 @@ mod tests {
         check(|x| x as f32);
     }
 
-    /// The lane-sum tree on every instruction set this machine has (lane counts 1 to 16 in
-    /// the two precisions), against a plain sum of each vector's lanes.
+    /// Runs `check()` on the scalar fallback and on each x86 instruction set this machine has.
+    fn on_every_instruction_set<W: WithSimd<Output = ()>>(check: impl Fn() -> W) {
+        Simd::vectorize(pulp::Scalar::new(), check());
+        #[cfg(target_arch = "x86_64")]
+        {
+            if let Some(simd) = pulp::x86::V3::try_new() {
+                Simd::vectorize(simd, check());
+            }
+            if let Some(simd) = pulp::x86::V4::try_new() {
+                Simd::vectorize(simd, check());
+            }
+        }
+    }
+
+    /// The lane-sum tree and the block transpose on every instruction set this machine has
+    /// (lane counts 1 to 16 in the two precisions), against a plain sum of each vector's lanes
+    /// and an element-by-element transpose.
     #[test]
-    fn lane_sums_match_plain_sums_on_every_instruction_set() {
+    fn lane_networks_match_plain_results_on_every_instruction_set() {
         struct Check;
         impl WithSimd for Check {
             type Output = ();
@@ -968,7 +1124,7 @@ mod tests {
                         .collect();
                     let v: [T::Vector<S>; DOTS] =
                         std::array::from_fn(|t| T::vectors::<S>(&values[t * lanes..]).0[0]);
-                    let sums = SumTree::<T, S>::new(simd).sums(simd, v);
+                    let sums = LaneTree::<T, S>::new(simd).sums(simd, v);
                     for (t, got) in sums.iter().enumerate() {
                         let want: f64 = values[t * lanes..(t + 1) * lanes]
                             .iter()
@@ -976,55 +1132,112 @@ mod tests {
                             .sum();
                         assert_eq!(got.to_f64(), want, "vector {t} of {lanes} lanes");
                     }
+                    let mut block = v;
+                    LaneTree::<T, S>::new(simd).transpose(simd, &mut block);
+                    let mut out = vec![T::ZERO; DOTS * lanes];
+                    for (row, x) in out.chunks_exact_mut(lanes).zip(&block) {
+                        T::vectors_mut::<S>(row).0[0] = *x;
+                    }
+                    for r in 0..lanes {
+                        for c in 0..lanes {
+                            assert_eq!(
+                                out[r * lanes + c].to_f64(),
+                                values[c * lanes + r].to_f64(),
+                                "({r}, {c}) of a {lanes}-lane block"
+                            );
+                        }
+                    }
                 }
                 run::<f32, S>(simd);
                 run::<f64, S>(simd);
             }
         }
-        Simd::vectorize(pulp::Scalar::new(), Check);
-        #[cfg(target_arch = "x86_64")]
-        {
-            if let Some(simd) = pulp::x86::V3::try_new() {
-                Simd::vectorize(simd, Check);
-            }
-            if let Some(simd) = pulp::x86::V4::try_new() {
-                Simd::vectorize(simd, Check);
-            }
-        }
+        on_every_instruction_set(|| Check);
         Arch::new().dispatch(Check);
     }
 
+    /// `gemm_abt` through one instruction set (the function itself takes the best).
+    fn gemm_abt_with<T: Real, S: Simd>(
+        simd: S,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[T],
+        b: &[T],
+        c: &mut [T],
+        ldc: usize,
+    ) {
+        let c = &mut c[..(m - 1) * ldc + n];
+        Simd::vectorize(
+            simd,
+            Dots {
+                m,
+                n,
+                k,
+                a,
+                b,
+                c,
+                ldc,
+            },
+        );
+    }
+
+    /// Every path of `gemm_abt` (outer products over whole vectors of columns with each row-block
+    /// size, chunks of terms past the panel buffer and a partial block of terms; dot products for
+    /// the remaining columns and for few rows) on every instruction set, in both precisions,
+    /// against a sum in `f64`.
     #[test]
     fn gemm_abt_matches_naive() {
-        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(13);
-        for &(m, n, k) in &[
-            (1, 1, 1),
-            (64, 18, 160),
-            (2, 66, 160),
-            (5, 3, 13),
-            (7, 5, 161),
-        ] {
-            let ldc = n + 1;
-            let a = rand_vec(&mut rng, m * k);
-            let b = rand_vec(&mut rng, n * k);
-            let c0 = rand_vec(&mut rng, m * ldc);
-            let mut c = c0.clone();
-            gemm_abt(m, n, k, &a, &b, &mut c, ldc);
-            let mut c32 = to_f32(&c0);
-            gemm_abt(m, n, k, &to_f32(&a), &to_f32(&b), &mut c32, ldc);
-            for i in 0..m {
-                for j in 0..n {
-                    let want: f64 = (0..k).map(|p| a[i * k + p] * b[j * k + p]).sum();
-                    let got = c[i * ldc + j] - c0[i * ldc + j];
-                    // ≤ 161 terms of magnitude ≤ 1: f64 differences in summation order
-                    // ≪ 1e-12; f32 inputs and sums, 162 terms × 6e-8 relative each < 1e-4.
-                    assert!((got - want).abs() < 1e-12, "{m}×{n}×{k}");
-                    let got32 = f64::from(c32[i * ldc + j]) - f64::from(c0[i * ldc + j] as f32);
-                    assert!((got32 - want).abs() < 1e-4, "f32 {m}×{n}×{k}");
+        struct Check;
+        impl WithSimd for Check {
+            type Output = ();
+            fn with_simd<S: Simd>(self, simd: S) {
+                let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(13);
+                for &(m, n, k) in &[
+                    (1, 1, 1),
+                    (64, 18, 160),
+                    (2, 66, 160),
+                    (5, 3, 13),
+                    (7, 5, 161),
+                    (37, 33, 300),
+                    (15, 16, 1100),
+                    (8, 40, 19),
+                ] {
+                    let ldc = n + 1;
+                    let a = rand_vec(&mut rng, m * k);
+                    let b = rand_vec(&mut rng, n * k);
+                    let c0 = rand_vec(&mut rng, m * ldc);
+                    let mut c = c0.clone();
+                    gemm_abt_with(simd, m, n, k, &a, &b, &mut c, ldc);
+                    let mut c32 = to_f32(&c0);
+                    gemm_abt_with(simd, m, n, k, &to_f32(&a), &to_f32(&b), &mut c32, ldc);
+                    for i in 0..m {
+                        for j in 0..n {
+                            let terms = (0..k).map(|p| a[i * k + p] * b[j * k + p]);
+                            let want: f64 = terms.clone().sum();
+                            let scale: f64 =
+                                terms.map(f64::abs).sum::<f64>() + c0[i * ldc + j].abs();
+                            // Any order of k + 1 additions with one rounding each errs by at
+                            // most (k + 1)·u of the sum of magnitudes; the f32 inputs add two
+                            // roundings per term (and C's own), so (k + 4)·u bounds both.
+                            let got = c[i * ldc + j] - c0[i * ldc + j];
+                            let bound = (k + 4) as f64 * f64::EPSILON * scale;
+                            assert!((got - want).abs() <= bound, "{m}×{n}×{k} ({i}, {j})");
+                            let c0_32 = f64::from(c0[i * ldc + j] as f32);
+                            let got32 = f64::from(c32[i * ldc + j]) - c0_32;
+                            let bound32 = (k + 4) as f64 * f64::from(f32::EPSILON) * scale;
+                            assert!(
+                                (got32 - want).abs() <= bound32,
+                                "f32 {m}×{n}×{k} ({i}, {j})"
+                            );
+                        }
+                        // The padding column is untouched.
+                        assert_eq!(c[i * ldc + n], c0[i * ldc + n]);
+                        assert_eq!(c32[i * ldc + n], c0[i * ldc + n] as f32);
+                    }
                 }
-                // The padding column is untouched.
-                assert_eq!(c[i * ldc + n], c0[i * ldc + n]);
             }
         }
+        on_every_instruction_set(|| Check);
     }
 }
