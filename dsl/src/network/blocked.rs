@@ -8,6 +8,7 @@
 //! weight gradient transposes its B a vector of rows at a time, in registers) and keep every
 //! partial sum of a block in registers.
 
+use super::aligned::Aligned;
 use super::kernel::{Real, Strided};
 use pulp::{Arch, Simd, WithSimd};
 use std::ops::Range;
@@ -615,7 +616,8 @@ impl<T: Real> WithSimd for Dots<'_, T> {
             0
         };
         if wide > 0 {
-            let mut panel = vec![T::ZERO; self.k.min(PANEL_ELEMENTS / lanes) * lanes];
+            let mut panel = Aligned::default();
+            panel.resize(self.k.min(PANEL_ELEMENTS / lanes) * lanes, T::ZERO);
             for j0 in (0..wide).step_by(lanes) {
                 self.outer_panel(simd, &tree, j0, &mut panel);
             }

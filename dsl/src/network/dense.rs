@@ -6,6 +6,7 @@
 //! one matrix product whose long, contiguous dimension is the batch.
 
 use super::activation::Activation;
+use super::aligned::Aligned;
 use super::blocked::{self, Epilogue};
 use super::kernel::{self, Real};
 use crate::scalar::Scalar;
@@ -140,11 +141,11 @@ impl Layer {
 #[derive(Clone, Debug, Default)]
 pub(crate) struct Tape<T = f64> {
     /// `xs[l]` is layer `l`'s input (`inputs × n`); `xs[L]` is the stack's output.
-    xs: Vec<Vec<T>>,
+    xs: Vec<Aligned<T>>,
     /// `ds[l]` is the derivative of layer `l`'s activation at its pre-activation.
-    ds: Vec<Vec<T>>,
-    g: Vec<T>,
-    gx: Vec<T>,
+    ds: Vec<Aligned<T>>,
+    g: Aligned<T>,
+    gx: Aligned<T>,
     n: usize,
 }
 
@@ -154,10 +155,10 @@ impl<T: Real> Tape<T> {
     pub fn input(&mut self, layers: &[Layer], rows: usize, n: usize) -> &mut [T] {
         let count = layers.len() + 1;
         if self.xs.len() < count {
-            self.xs.resize_with(count, Vec::new);
+            self.xs.resize_with(count, Aligned::default);
         }
         if self.ds.len() < layers.len() {
-            self.ds.resize_with(layers.len(), Vec::new);
+            self.ds.resize_with(layers.len(), Aligned::default);
         }
         self.n = n;
         let x = &mut self.xs[0];

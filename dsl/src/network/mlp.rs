@@ -2,6 +2,7 @@
 //! before every layer (the throwing network).
 
 use super::activation::Activation;
+use super::aligned::Aligned;
 use super::blocked::{self, Epilogue};
 use super::dense::{Dense, Layer, Stack, Tape};
 use super::kernel::{self, Real};
@@ -196,39 +197,39 @@ struct Scratch {
 #[derive(Debug, Default)]
 struct PassScratch<T> {
     tape: Tape<T>,
-    extra: Vec<T>,
+    extra: Aligned<T>,
     /// Outputs and their cotangents, sample-major, as the callback sees them.
     out: Vec<f64>,
     dout: Vec<f64>,
     /// The output cotangent, feature-major.
-    g: Vec<T>,
+    g: Aligned<T>,
     /// Cotangents of the first layer's input and of the re-injected rows.
-    dx0: Vec<T>,
-    dextra: Vec<T>,
+    dx0: Aligned<T>,
+    dextra: Aligned<T>,
 }
 
 /// One layer's context and latent terms in a latent-grid pass.
 #[derive(Debug, Default)]
 struct GridTerms<T> {
     /// The context term (bias included), `width × n_contexts`.
-    context: Vec<T>,
+    context: Aligned<T>,
     /// The latent term per object slot, then per context with several varying slots their
     /// sum, then a zero block; each block `width × n_latents`.
-    latent: Vec<T>,
+    latent: Aligned<T>,
 }
 
 /// Buffers of the latent-grid pass ([`Mlp::grid_pass`]).
 #[derive(Debug, Default)]
 struct GridScratch<T> {
     /// Context inputs with the varying slots zeroed, feature-major `in0 × n_contexts`.
-    contexts: Vec<T>,
+    contexts: Aligned<T>,
     /// The varying latents, feature-major `d × n_latents`.
-    latents: Vec<T>,
+    latents: Aligned<T>,
     /// Each layer's parts of the pre-activation that depend on the context or the latent only.
     terms: Vec<GridTerms<T>>,
     /// Hidden layers at one context, ping-pong, `width × n_latents`.
-    hidden: Vec<T>,
-    next: Vec<T>,
+    hidden: Aligned<T>,
+    next: Aligned<T>,
 }
 
 thread_local! {
@@ -252,7 +253,7 @@ impl Mlp {
         params: &[T],
         batch: &Batch,
         tape: &mut Tape<T>,
-        extra_rows: &mut Vec<T>,
+        extra_rows: &mut Aligned<T>,
         for_adjoint: bool,
     ) -> Vec<Layer> {
         let d = self.io();
@@ -703,7 +704,7 @@ impl Mlp {
         );
         let (g, kf, kl) = (d.globals, k * d.object_features, k * d.latent);
         if extra > 0 {
-            for (a, &b) in s.dx0[(g + kf) * n..].iter_mut().zip(&s.dextra) {
+            for (a, &b) in s.dx0[(g + kf) * n..].iter_mut().zip(s.dextra.iter()) {
                 *a += b;
             }
         }

@@ -482,6 +482,7 @@ pub enum Precision {
 }
 
 pub mod activation;
+mod aligned;
 pub mod architecture;
 mod blocked;
 pub mod dense;
