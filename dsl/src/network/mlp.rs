@@ -199,8 +199,8 @@ struct PassScratch<T> {
     tape: Tape<T>,
     extra: Aligned<T>,
     /// Outputs and their cotangents, sample-major, as the callback sees them.
-    out: Vec<f64>,
-    dout: Vec<f64>,
+    out: Aligned<f64>,
+    dout: Aligned<f64>,
     /// The output cotangent, feature-major.
     g: Aligned<T>,
     /// Cotangents of the first layer's input and of the re-injected rows.
