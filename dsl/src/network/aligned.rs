@@ -43,6 +43,19 @@ impl<T: Copy + Default> Aligned<T> {
         self.len = len;
     }
 
+    /// Resizes to `len` for a caller that overwrites every element: the first
+    /// `min(len, old len)` are kept and the rest hold whatever the allocation last held (zero
+    /// when new), so a buffer reused at a steady size is never filled.
+    pub fn resize_for_overwrite(&mut self, len: usize) {
+        let kept = self.len.min(len);
+        if self.start + len <= self.buf.len() {
+            self.len = len;
+        } else {
+            self.len = kept;
+            self.resize(len, T::default());
+        }
+    }
+
     /// Empties the buffer, keeping its allocation.
     pub fn clear(&mut self) {
         self.len = 0;
@@ -97,6 +110,13 @@ mod tests {
             v.truncate(len / 2);
             assert_eq!(&a[..], &v[..]);
         }
+        // Kept elements survive a resize for overwriting; the rest are some earlier values.
+        a.clear();
+        a.resize(6, 7.0);
+        a.truncate(2);
+        a.resize_for_overwrite(5000);
+        assert_eq!((&a[..2], a.len()), (&[7.0, 7.0][..], 5000));
+        assert_eq!(a.as_ptr() as usize % ALIGN, 0);
         a.clear();
         assert!(a.is_empty());
         let mut b = Aligned::<f64>::default();

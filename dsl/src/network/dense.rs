@@ -162,7 +162,7 @@ impl<T: Real> Tape<T> {
         }
         self.n = n;
         let x = &mut self.xs[0];
-        x.resize(rows * n, T::ZERO);
+        x.resize_for_overwrite(rows * n);
         &mut x[..rows * n]
     }
 
@@ -198,7 +198,7 @@ impl Stack<'_> {
             let x = &head[l][..in_w * n];
             let y = &mut tail[0];
             let extra_here = if l + 1 < last { self.extra_rows } else { 0 };
-            y.resize((out_w + extra_here) * n, T::ZERO);
+            y.resize_for_overwrite((out_w + extra_here) * n);
             let (y_main, y_extra) = y.split_at_mut(out_w * n);
             let d = &mut tape.ds[l];
             // The adjoint of ReLU needs only the layer's output, so only smooth activations
@@ -274,7 +274,7 @@ impl Stack<'_> {
             }
             let range = layer.offset..layer.offset + layer.dense.n_params();
             if l > 0 {
-                gx.resize(in_w * n, T::ZERO);
+                gx.resize_for_overwrite(in_w * n);
                 let prev = in_w - self.extra_rows;
                 // Layer l's input is layer l − 1's output (then the extra rows).
                 let below_is_relu = self.layers[l - 1].act == Activation::Relu;

@@ -678,15 +678,14 @@ impl Mlp {
         let n = batch.len();
         let o = d.outputs;
         let layers = self.forward_tape(params, batch, &mut s.tape, &mut s.extra, true);
-        s.out.clear();
-        s.out.resize(n * o, 0.0);
+        s.out.resize_for_overwrite(n * o);
         kernel::transpose_convert(o, n, s.tape.output(&layers), n, &mut s.out);
         s.dout.clear();
         s.dout.resize(n * o, 0.0);
         cotangent(&s.out, &mut s.dout);
-        s.g.resize(o * n, T::ZERO);
+        s.g.resize_for_overwrite(o * n);
         kernel::transpose_convert(n, o, &s.dout, o, &mut s.g);
-        s.dx0.resize(in0 * n, T::ZERO);
+        s.dx0.resize_for_overwrite(in0 * n);
         s.dextra.clear();
         s.dextra.resize(extra * n, T::ZERO);
         Stack {
