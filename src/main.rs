@@ -184,6 +184,15 @@ fn run(cli: Cli) -> Result<serde_json::Value, String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // The command runs on a worker of rayon's global pool, so the engines' parallel regions
+    // fork from inside the pool. Called from this thread instead, every region (a training
+    // step is one, an SMC update about six) would be handed to the pool while this thread
+    // sleeps and is woken again, and on two cores this third thread competes with the
+    // workers: about a tenth of `bench train-step`'s time.
+    rayon::scope(|_| run_cli(cli))
+}
+
+fn run_cli(cli: Cli) -> ExitCode {
     // suggest and predict stream JSON Lines, so these commands write their own output.
     if let Command::Byod(command) = &cli.command {
         return match ofm::byod::run_command(command, &mut std::io::stdout().lock()) {

@@ -582,3 +582,48 @@ fn csv_writer_rejects_changing_columns() {
         "{err:?}"
     );
 }
+
+/// Records, at every step, which worker of the current rayon pool runs the loop (`None` off the
+/// pool).
+struct WorkerIndex(std::sync::Arc<std::sync::Mutex<Vec<Option<usize>>>>);
+
+impl<R> Observer<R> for WorkerIndex {
+    fn on_step(&mut self, _step: u64, _record: &R) -> Result<(), ObserverError> {
+        self.0.lock().unwrap().push(rayon::current_thread_index());
+        Ok(())
+    }
+}
+
+#[test]
+fn the_loop_runs_on_a_worker_of_the_current_pool() {
+    let engine = NoisyQuadratic::new(Vec::new());
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    // Called from a thread outside any pool: the loop moves to a worker of the global pool.
+    assert_eq!(rayon::current_thread_index(), None);
+    let off_pool = Runner::new(&engine)
+        .max_steps(4)
+        .observer(Box::new(WorkerIndex(seen.clone())))
+        .run(engine.init(3))
+        .unwrap();
+    let indices = std::mem::take(&mut *seen.lock().unwrap());
+    assert_eq!(indices.len(), 4);
+    assert!(indices.iter().all(Option::is_some), "{indices:?}");
+    // Called from inside a pool: the loop stays in that pool, and the result is the same.
+    let in_pool = pool.install(|| {
+        Runner::new(&engine)
+            .max_steps(4)
+            .observer(Box::new(WorkerIndex(seen.clone())))
+            .run(engine.init(3))
+            .unwrap()
+    });
+    let indices = seen.lock().unwrap().clone();
+    assert!(
+        indices.iter().all(|i| i.is_some_and(|i| i < 2)),
+        "{indices:?}"
+    );
+    assert_eq!(off_pool.state, in_pool.state);
+}

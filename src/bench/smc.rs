@@ -29,10 +29,13 @@ pub fn bench_smc_update() -> Value {
     }
     let after_20 = state.clone();
     let mut report = Workload::SmcUpdate.timed_against_f32_floor("ms_per_update", || {
-        median_time(|| {
-            let mut s = after_20.clone();
-            ibis.update(&mut s, &target).expect("update");
-            std::hint::black_box(&s);
+        // On a worker of the pool, as the `ofm` commands run.
+        rayon::scope(|_| {
+            median_time(|| {
+                let mut s = after_20.clone();
+                ibis.update(&mut s, &target).expect("update");
+                std::hint::black_box(&s);
+            })
         }) * 1e3
     });
     report["particles"] = json!(1000);

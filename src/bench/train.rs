@@ -29,7 +29,8 @@ pub fn synthetic_throws(n: usize, objects: usize, seed: u64) -> Vec<Transition> 
 }
 
 /// `{"ms_per_step": …}` for exactly the step: 10 members × batch 16 × 10 latent samples,
-/// 20 objects, 1000 data points, Adam on θ and on q(Z), on the global rayon pool; with the
+/// 20 objects, 1000 data points, Adam on θ and on q(Z), run on a worker of the global rayon pool
+/// as [`Runner`](ofm_inference::engine::Runner) runs its steps; with the
 /// step's `f32` floor measured around it (`times_f32_floor`, see
 /// [`Workload::timed_against_f32_floor`]).
 pub fn bench_train_step() -> Value {
@@ -38,8 +39,11 @@ pub fn bench_train_step() -> Value {
     let engine = TrainEngine::new(&model, &data, 20, TrainConfig::default()).expect("valid engine");
     let mut state = engine.init_state();
     let mut report = Workload::TrainStep.timed_against_f32_floor("ms_per_step", || {
-        median_time(|| {
-            engine.step(&mut state).expect("finite step");
+        // On a worker of the pool, as `Runner` runs its steps (see `Runner::run_from_checkpoint`).
+        rayon::scope(|_| {
+            median_time(|| {
+                engine.step(&mut state).expect("finite step");
+            })
         }) * 1e3
     });
     report["members"] = json!(10);

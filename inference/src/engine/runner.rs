@@ -186,7 +186,7 @@ pub struct Runner<E: Engine> {
     early_stopping: Option<EarlyStopping>,
     restore_best: bool,
     max_rejections: u64,
-    observers: Vec<Box<dyn Observer<E::Record>>>,
+    observers: Vec<Box<dyn Observer<E::Record> + Send>>,
     checkpoint: Option<(PathBuf, u64)>,
     keep_trace: bool,
     progress: bool,
@@ -265,7 +265,7 @@ impl<E: Engine> Runner<E> {
     }
 
     /// Add an observer; observers are called in the order added.
-    pub fn observer(mut self, observer: Box<dyn Observer<E::Record>>) -> Self {
+    pub fn observer(mut self, observer: Box<dyn Observer<E::Record> + Send>) -> Self {
         self.observers.push(observer);
         self
     }
@@ -299,7 +299,12 @@ impl<E: Engine> Runner<E> {
     ///
     /// # Errors
     /// See [`RunError`].
-    pub fn run(self, state: E::State) -> Result<RunReport<E::State, E::Record>, RunError> {
+    pub fn run(self, state: E::State) -> Result<RunReport<E::State, E::Record>, RunError>
+    where
+        E: Send,
+        E::State: Send,
+        E::Record: Send,
+    {
         self.run_from_checkpoint(Checkpoint::new(state))
     }
 
@@ -308,10 +313,12 @@ impl<E: Engine> Runner<E> {
     ///
     /// # Errors
     /// [`RunError::Checkpoint`] if the file cannot be read; otherwise as [`Runner::run`].
-    pub fn resume(
-        self,
-        path: impl AsRef<Path>,
-    ) -> Result<RunReport<E::State, E::Record>, RunError> {
+    pub fn resume(self, path: impl AsRef<Path>) -> Result<RunReport<E::State, E::Record>, RunError>
+    where
+        E: Send,
+        E::State: Send,
+        E::Record: Send,
+    {
         let checkpoint = Checkpoint::load(path)?;
         self.run_from_checkpoint(checkpoint)
     }
@@ -321,9 +328,27 @@ impl<E: Engine> Runner<E> {
     /// If early stopping with restoring is on but the checkpoint carries no best state
     /// (it was written without early stopping), validation bookkeeping starts afresh.
     ///
+    /// The loop runs on a worker of the current rayon pool (the global one, unless called from
+    /// inside another), so that the engine's parallel regions fork from inside the pool: from
+    /// any other thread, every region would be handed over to the pool while the calling
+    /// thread sleeps and is woken again, which costs a short step (e.g. one of
+    /// `ofm bench train-step`) a noticeable share of its time.
+    ///
     /// # Errors
     /// See [`RunError`].
     pub fn run_from_checkpoint(
+        self,
+        ck: Checkpoint<E::State>,
+    ) -> Result<RunReport<E::State, E::Record>, RunError>
+    where
+        E: Send,
+        E::State: Send,
+        E::Record: Send,
+    {
+        rayon::scope(|_| self.run_on_this_thread(ck))
+    }
+
+    fn run_on_this_thread(
         mut self,
         mut ck: Checkpoint<E::State>,
     ) -> Result<RunReport<E::State, E::Record>, RunError> {
@@ -522,7 +547,7 @@ impl<E: Engine> Runner<E> {
 
 /// Call `f` on every observer, stopping at the first error.
 fn notify<R>(
-    observers: &mut [Box<dyn Observer<R>>],
+    observers: &mut [Box<dyn Observer<R> + Send>],
     mut f: impl FnMut(&mut dyn Observer<R>) -> Result<(), ObserverError>,
 ) -> Result<(), ObserverError> {
     for o in observers {
