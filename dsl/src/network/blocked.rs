@@ -969,9 +969,9 @@ mod tests {
             (6, 40, 0),
             (37, 300, 40),
         ] {
-            for transposed in [false, true] {
-                let (rs, cs) = if transposed { (1, m) } else { (k + 1, 1) };
-                let a = rand_vec(&mut rng, m.max(1) * (k + 1));
+            // Rows adjacent, columns adjacent, neither.
+            for (rs, cs) in [(k + 1, 1), (1, m), (2 * k + 1, 2)] {
+                let a = rand_vec(&mut rng, m.max(1) * (2 * k + 1));
                 let b = rand_vec(&mut rng, k * n);
                 let want = naive(m, n, k, &a, (rs, cs), &b);
                 let c0 = rand_vec(&mut rng, m * n);
