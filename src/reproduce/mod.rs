@@ -862,4 +862,42 @@ mod tests {
         assert_eq!(build_identity(), expected);
         assert_ne!(fnv1a(b"ofm"), fnv1a(b"ofn"));
     }
+
+    /// A run whose metric could not be evaluated at some step (NaN, written as `null`) merges.
+    #[test]
+    fn merge_reads_back_nan_entries() {
+        let shard = |run: usize, values: Vec<f64>| Results {
+            config: serde_json::json!({"runs": 2}),
+            runs: vec![RunResult {
+                figure: Figure::Fig2Throwing,
+                strategy: Strategy::Random,
+                run,
+                seed: run as u64,
+                metric: "rmse".to_owned(),
+                values,
+                actions: vec![],
+                outcomes: vec![],
+                falls: vec![],
+                executions: 0,
+            }],
+        };
+        let root = std::env::temp_dir().join(format!("ofm-merge-nan-{}", std::process::id()));
+        let dirs = [root.join("b"), root.join("a")];
+        for (dir, results) in dirs
+            .iter()
+            .zip([shard(1, vec![0.5, 0.25]), shard(0, vec![1.0, f64::NAN])])
+        {
+            std::fs::create_dir_all(dir).unwrap();
+            let text = serde_json::to_string_pretty(&results).unwrap();
+            std::fs::write(dir.join("runs.json"), text).unwrap();
+        }
+        let merged = merge(&dirs);
+        std::fs::remove_dir_all(&root).unwrap();
+        let merged = merged.unwrap();
+        let runs: Vec<usize> = merged.runs.iter().map(|r| r.run).collect();
+        assert_eq!(runs, [0, 1]);
+        assert_eq!(merged.runs[0].values[0], 1.0);
+        assert!(merged.runs[0].values[1].is_nan());
+        assert_eq!(merged.runs[1].values, [0.5, 0.25]);
+    }
 }

@@ -80,11 +80,14 @@ pub struct RunResult {
     pub seed: u64,
     /// Metric name ("regret" or "rmse").
     pub metric: String,
-    /// The metric after 0, 1, …, budget acquisitions.
+    /// The metric after 0, 1, …, budget acquisitions; NaN where it could not be evaluated
+    /// (written as `null`, see [`nan_as_null`]).
+    #[serde(with = "nan_as_null")]
     pub values: Vec<f64>,
     /// The experiments chosen, as JSON (one per acquisition).
     pub actions: Vec<serde_json::Value>,
     /// Their outcomes.
+    #[serde(with = "nan_as_null")]
     pub outcomes: Vec<f64>,
     /// Stacking: how many of the task's executed test towers fell after 0, 1, …, budget
     /// acquisitions (empty for throwing, and in results written before falls were recorded).
@@ -94,6 +97,24 @@ pub struct RunResult {
     /// fall records).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub executions: usize,
+}
+
+/// JSON has no spelling for NaN: a NaN entry is written as `null` and read back as NaN, so that
+/// `--merge` accepts what the runs wrote (serde_json writes NaN as `null` but refuses `null` for an
+/// `f64`). Infinities, which JSON cannot spell either, are also written as `null`.
+pub mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(values: &[f64], serializer: S) -> Result<S::Ok, S::Error> {
+        let entries: Vec<Option<f64>> =
+            values.iter().map(|v| v.is_finite().then_some(*v)).collect();
+        entries.serialize(serializer)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Vec<f64>, D::Error> {
+        let entries = Vec::<Option<f64>>::deserialize(deserializer)?;
+        Ok(entries.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+    }
 }
 
 fn is_zero(n: &usize) -> bool {
@@ -113,5 +134,47 @@ impl Results {
     /// Sorts runs into their canonical order.
     pub fn sort(&mut self) {
         self.runs.sort_by_key(|r| (r.figure, r.strategy, r.run));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run_with(values: Vec<f64>) -> RunResult {
+        RunResult {
+            figure: Figure::Fig2Throwing,
+            strategy: Strategy::Random,
+            run: 0,
+            seed: 7,
+            metric: "rmse".to_owned(),
+            values,
+            actions: vec![],
+            outcomes: vec![0.25, f64::NAN],
+            falls: vec![],
+            executions: 0,
+        }
+    }
+
+    #[test]
+    fn nan_entries_round_trip_through_json() {
+        let written = run_with(vec![1.5, f64::NAN, 0.125, f64::INFINITY]);
+        let text = serde_json::to_string(&written).unwrap();
+        assert!(text.contains(r#""values":[1.5,null,0.125,null]"#), "{text}");
+        assert!(text.contains(r#""outcomes":[0.25,null]"#), "{text}");
+        let back: RunResult = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.values[0], 1.5);
+        assert!(back.values[1].is_nan() && back.values[3].is_nan());
+        assert_eq!(back.values[2], 0.125);
+        assert_eq!(back.outcomes[0], 0.25);
+        assert!(back.outcomes[1].is_nan());
+        // Finite values keep every bit (serde_json's float_roundtrip).
+        let exact = run_with(vec![0.1 + 0.2, 1.0 / 3.0]);
+        let back: RunResult =
+            serde_json::from_str(&serde_json::to_string(&exact).unwrap()).unwrap();
+        assert_eq!(back.values, exact.values);
+        // Anything but a number or null is still refused.
+        let bad = text.replace("[1.5,null", r#"["1.5",null"#);
+        assert!(serde_json::from_str::<RunResult>(&bad).is_err());
     }
 }
