@@ -235,10 +235,18 @@ impl ProposalShape {
 
     /// `L x`.
     fn apply(&self, x: &[f64]) -> Vec<f64> {
+        let mut out = x.to_vec();
+        self.apply_in_place(&mut out);
+        out
+    }
+
+    /// `x ← L x`: row `i` reads only `x[..=i]`, so going up from the last row leaves every
+    /// input unread until it is overwritten.
+    fn apply_in_place(&self, x: &mut [f64]) {
         let d = self.dim;
-        (0..d)
-            .map(|i| (0..=i).map(|k| self.chol[i * d + k] * x[k]).sum())
-            .collect()
+        for i in (0..d).rev() {
+            x[i] = (0..=i).map(|k| self.chol[i * d + k] * x[k]).sum();
+        }
     }
 
     /// `L⁻¹ r` by forward substitution.
@@ -371,19 +379,25 @@ fn random_walk_sweep<T: LatentTarget + ?Sized>(
 ) -> Result<usize, SmcError> {
     let d = cloud.dim();
     let n = cloud.len();
-    let draws: Vec<(Vec<f64>, f64)> = (0..n)
-        .into_par_iter()
-        .map(|p| {
+    // Filled in place, one particle's row at a time, rather than through three small vectors
+    // per particle.
+    let mut proposals = vec![0.0; n * d];
+    let mut log_us = vec![0.0; n];
+    proposals
+        .par_chunks_mut(d.max(1))
+        .zip(log_us.par_iter_mut())
+        .enumerate()
+        .for_each(|(p, (proposal, log_u))| {
             let mut rng = particle_rng(seed, step, purpose, p as u64);
-            let xi: Vec<f64> = (0..d).map(|_| StandardNormal.sample(&mut rng)).collect();
-            let log_u = rng.random::<f64>().ln();
-            let offset = shape.apply(&xi);
-            let z = cloud.particle(p);
-            let proposal: Vec<f64> = z.iter().zip(&offset).map(|(a, b)| a + scale * b).collect();
-            (proposal, log_u)
-        })
-        .collect();
-    let proposals: Vec<f64> = draws.iter().flat_map(|(z, _)| z.iter().copied()).collect();
+            for xi in proposal.iter_mut() {
+                *xi = StandardNormal.sample(&mut rng);
+            }
+            *log_u = rng.random::<f64>().ln();
+            shape.apply_in_place(proposal);
+            for (offset, &z) in proposal.iter_mut().zip(cloud.particle(p)) {
+                *offset = z + scale * *offset;
+            }
+        });
     let log_prior = batch_log_prior(density.target(), &proposals, d)?;
     let mut log_lik = vec![0.0; n];
     // A proposal outside the prior's support is rejected whatever its likelihood says, so only
@@ -411,8 +425,8 @@ fn random_walk_sweep<T: LatentTarget + ?Sized>(
         let log_alpha = density.combine(lp, ll)
             - density.combine(cloud.log_prior()[p], cloud.log_likelihood()[p]);
         // NaN (both densities zero) compares false: rejected.
-        if draws[p].1 < log_alpha {
-            cloud.set(p, &draws[p].0, lp, ll);
+        if log_us[p] < log_alpha {
+            cloud.set(p, &proposals[p * d..(p + 1) * d], lp, ll);
             accepted += 1;
         }
     }
