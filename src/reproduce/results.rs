@@ -103,12 +103,10 @@ pub struct RunResult {
 /// `--merge` accepts what the runs wrote (serde_json writes NaN as `null` but refuses `null` for an
 /// `f64`). Infinities, which JSON cannot spell either, are also written as `null`.
 pub mod nan_as_null {
-    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+    use serde::{Deserialize, Deserializer, Serializer};
 
     pub fn serialize<S: Serializer>(values: &[f64], serializer: S) -> Result<S::Ok, S::Error> {
-        let entries: Vec<Option<f64>> =
-            values.iter().map(|v| v.is_finite().then_some(*v)).collect();
-        entries.serialize(serializer)
+        serializer.collect_seq(values.iter().map(|v| v.is_finite().then_some(*v)))
     }
 
     pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Vec<f64>, D::Error> {
