@@ -54,9 +54,9 @@ enum BenchCommand {
     SmcUpdate,
     /// Time per simulated throw over random throws.
     Simulate {
-        /// Number of throws.
-        #[arg(long, default_value_t = 200)]
-        throws: usize,
+        /// Number of throws (at most 1 000 000: they are drawn up front).
+        #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(..=1_000_000))]
+        throws: u64,
         /// Seed of the random balls and throws.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -127,7 +127,7 @@ fn run(cli: Cli) -> Result<serde_json::Value, String> {
             BenchCommand::SmcUpdate => ofm::bench::smc::bench_smc_update(),
             BenchCommand::Peak => ofm::bench::peak::bench_peak(),
             BenchCommand::Simulate { throws, seed } => {
-                ofm::bench::simulate::bench_simulate(throws, seed)
+                ofm::bench::simulate::bench_simulate(throws as usize, seed)
             }
             BenchCommand::Stability { seed } => ofm::bench::stability::bench_stability(seed),
         }),

@@ -4,7 +4,7 @@
 //! Bernoulli outcome), on generated data with a known answer, through the `ofm` binary, and
 //! against inconsistent files.
 
-use ofm::byod::commands::{Prediction, Suggestion, predict, suggest};
+use ofm::byod::commands::{Prediction, Suggestion, limits, predict, suggest};
 use ofm::byod::{
     AdaptArgs, AdaptMethod, ByodCommand, ByodError, Posterior, PosteriorFile, PredictArgs,
     SuggestArgs, TrainArgs, TrainedModel, run_adapt, run_command, run_predict, run_suggest,
@@ -166,6 +166,21 @@ fn throwing_files_round_trip_every_command() {
         })
     ));
 
+    // Sizes whose buffers could not be allocated are refused up front, naming the option.
+    let refused = |r: Result<Value, ByodError>| match r {
+        Err(ByodError::Usage { option, .. }) => option,
+        other => panic!("expected a usage error, got {other:?}"),
+    };
+    let mut huge = smc.clone();
+    huge.particles = Some(limits::PARTICLE_VALUES / 2 + 1);
+    assert_eq!(refused(run_adapt(&huge)), "particles");
+    let mut huge = vi.clone();
+    huge.latent_samples = Some(limits::SAMPLES_PER_PASS / 6 + 1);
+    assert_eq!(refused(run_adapt(&huge)), "latent-samples");
+    let mut huge = train.clone();
+    huge.latent_samples = usize::MAX;
+    assert_eq!(refused(run_train(&huge)), "latent-samples");
+
     // Suggest: the top k, best first, each the best of the rest.
     let mut sg = SuggestArgs::new(&model_path, &smc_path, dir.join("candidates.csv"));
     sg.k = 5;
@@ -191,6 +206,16 @@ fn throwing_files_round_trip_every_command() {
     sg_vi.posterior = vi_path.clone();
     sg_vi.samples = 16;
     assert_eq!(suggest(&sg_vi).unwrap().len(), 40);
+    let suggest_refused = |args: &SuggestArgs| match suggest(args) {
+        Err(ByodError::Usage { option, .. }) => option,
+        other => panic!("expected a usage error, got {other:?}"),
+    };
+    let mut huge = sg_vi.clone();
+    huge.samples = limits::POSTERIOR_DRAWS + 1;
+    assert_eq!(suggest_refused(&huge), "samples");
+    let mut huge = sg.clone();
+    huge.mc_draws = limits::MC_DRAWS + 1;
+    assert_eq!(suggest_refused(&huge), "mc-draws");
 
     // Predict the held-out throws of the new ball (outcomes given: log densities).
     let mut pr = PredictArgs::new(&model_path, dir.join("test.csv"));
@@ -206,6 +231,15 @@ fn throwing_files_round_trip_every_command() {
         check_prediction_line(v);
         assert!(f(&v["log_density"]).is_finite(), "{v}");
     }
+    let mut huge = pr.clone();
+    huge.samples = limits::POSTERIOR_DRAWS + 1;
+    assert!(matches!(
+        predict(&huge),
+        Err(ByodError::Usage {
+            option: "samples",
+            ..
+        })
+    ));
     // Without a posterior the new ball is an unknown object: named by file, line and field.
     let e = predict(&PredictArgs::new(&model_path, dir.join("test.csv"))).unwrap_err();
     assert_eq!(

@@ -105,3 +105,24 @@ fn tiny_reproduction_writes_every_file_and_shards_merge_exactly() {
         let _ = std::fs::remove_dir_all(d);
     }
 }
+
+#[test]
+fn runs_and_threads_beyond_their_limits_are_usage_errors() {
+    use ofm::reproduce::{MAX_RUNS, MAX_THREADS, ReproduceError};
+    let out = dir("limits");
+    let refused = |a: &ReproduceArgs| match run(a) {
+        Err(ReproduceError::Usage { option, .. }) => option,
+        other => panic!("expected a usage error, got {other:?}"),
+    };
+    let runs = ReproduceArgs {
+        runs: MAX_RUNS + 1,
+        ..args(&out)
+    };
+    assert_eq!(refused(&runs), "runs");
+    let threads = ReproduceArgs {
+        threads: Some(MAX_THREADS + 1),
+        ..args(&out)
+    };
+    assert_eq!(refused(&threads), "threads");
+    assert!(!out.exists(), "nothing is written");
+}

@@ -140,6 +140,68 @@ fn positive(option: &'static str, v: usize) -> Result<usize, ByodError> {
     }
 }
 
+/// The largest sizes the count options accept.
+///
+/// Each sizes buffers that are allocated at once. Far beyond the paper's settings (10 latent
+/// samples per transition, 1000 particles, 256 draws) an allocation would fail, which aborts
+/// the process; the commands refuse such values with an error instead. The bounds leave three
+/// orders of magnitude above the defaults.
+pub mod limits {
+    /// Latent samples drawn in one member's pass: min(--batch-size, transitions) ×
+    /// --latent-samples (VI adaptation is full-batch: all the new object's transitions).
+    pub const SAMPLES_PER_PASS: usize = 1 << 20;
+    /// SMC particle coordinates: --particles × the latent dimension.
+    pub const PARTICLE_VALUES: usize = 1 << 25;
+    /// `suggest --samples` and `predict --samples`: latent draws per posterior or transition.
+    pub const POSTERIOR_DRAWS: usize = 1 << 20;
+    /// `suggest --mc-draws`: Monte Carlo draws per information-gain estimate.
+    pub const MC_DRAWS: usize = 1 << 24;
+}
+
+/// `v` if it lies in 1..=`max`.
+fn count(option: &'static str, v: usize, max: usize) -> Result<usize, ByodError> {
+    positive(option, v)?;
+    if v > max {
+        return Err(ByodError::Usage {
+            option,
+            reason: format!("{v} is more than the {max} supported"),
+        });
+    }
+    Ok(v)
+}
+
+/// Checks that `particles` × `dim` stay within [`limits::PARTICLE_VALUES`].
+fn particle_values(particles: usize, dim: usize) -> Result<(), ByodError> {
+    match particles.checked_mul(dim) {
+        Some(n) if n <= limits::PARTICLE_VALUES => Ok(()),
+        _ => Err(ByodError::Usage {
+            option: "particles",
+            reason: format!(
+                "{particles} particles × {dim} latent dimensions is more than the {} particle \
+                 coordinates supported",
+                limits::PARTICLE_VALUES
+            ),
+        }),
+    }
+}
+
+/// `latent_samples` if `batch` transitions × `latent_samples` stay within
+/// [`limits::SAMPLES_PER_PASS`]; `lower` names what to reduce.
+fn samples_per_pass(batch: usize, latent_samples: usize, lower: &str) -> Result<usize, ByodError> {
+    let latent_samples = positive("latent-samples", latent_samples)?;
+    match batch.checked_mul(latent_samples) {
+        Some(n) if n <= limits::SAMPLES_PER_PASS => Ok(latent_samples),
+        _ => Err(ByodError::Usage {
+            option: "latent-samples",
+            reason: format!(
+                "{batch} transitions × {latent_samples} samples per member pass is more than the \
+                 {} supported; lower {lower}",
+                limits::SAMPLES_PER_PASS
+            ),
+        }),
+    }
+}
+
 fn adam(option: &'static str, lr: f64) -> Result<Adam, ByodError> {
     Adam::with_lr(lr).map_err(|e| ByodError::Usage {
         option,
@@ -274,7 +336,7 @@ pub fn run_train(args: &TrainArgs) -> Result<Value, ByodError> {
         });
     }
     let batch_size = positive("batch-size", args.batch_size)?;
-    let latent_samples = positive("latent-samples", args.latent_samples)?;
+    positive("latent-samples", args.latent_samples)?;
     if args.patience == 0 {
         return Err(ByodError::Usage {
             option: "patience",
@@ -303,6 +365,11 @@ pub fn run_train(args: &TrainArgs) -> Result<Value, ByodError> {
     let train: Vec<Transition> = train_idx.iter().map(|&i| all[i].clone()).collect();
     let val: Vec<Transition> = val_idx.iter().map(|&i| all[i].clone()).collect();
     let train_rows: Vec<&Row> = train_idx.iter().map(|&i| &data.rows[i]).collect();
+    let latent_samples = samples_per_pass(
+        batch_size.min(train.len()),
+        args.latent_samples,
+        "--batch-size or --latent-samples",
+    )?;
     let val_rows: Vec<&Row> = val_idx.iter().map(|&i| &data.rows[i]).collect();
 
     let mut model = spec.build_with_seed(&args.spec, seed)?;
@@ -562,8 +629,10 @@ pub fn run_adapt(args: &AdaptArgs) -> Result<Value, ByodError> {
                 settings.config.latent_optimizer = adam("lr", lr)?;
             }
             if let Some(s) = args.latent_samples {
-                settings.config.latent_samples = positive("latent-samples", s)?;
+                settings.config.latent_samples = s;
             }
+            // Full-batch: every transition in each pass.
+            samples_per_pass(ts.len(), settings.config.latent_samples, "--latent-samples")?;
             if settings.steps + settings.anneal_steps == 0 {
                 return Err(ByodError::Usage {
                     option: "steps",
@@ -585,6 +654,7 @@ pub fn run_adapt(args: &AdaptArgs) -> Result<Value, ByodError> {
             if let Some(p) = args.particles {
                 settings.particles = positive("particles", p)?;
             }
+            particle_values(settings.particles, tm.model.latent_dim())?;
             if let Some(m) = args.moves {
                 settings.moves = m;
             }
@@ -726,7 +796,7 @@ fn posterior_points(
 ) -> Result<WeightedLatents, ByodError> {
     match posterior {
         Posterior::Gaussian(q) => {
-            let samples = positive("samples", samples)?;
+            let samples = count("samples", samples, limits::POSTERIOR_DRAWS)?;
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let points: Vec<f64> = (0..samples).flat_map(|_| q.draw(&mut rng)).collect();
             Ok(WeightedLatents::uniform(q.dim(), points))
@@ -754,7 +824,7 @@ pub fn suggest(args: &SuggestArgs) -> Result<Vec<Suggestion>, ByodError> {
     let ts = data.transitions(&ids)?;
     let rows: Vec<&Row> = data.rows.iter().collect();
     check_all(&tm.model, &data.path, &rows, &ts, new_index + 1)?;
-    let mc_draws = positive("mc-draws", args.mc_draws)?;
+    let mc_draws = count("mc-draws", args.mc_draws, limits::MC_DRAWS)?;
     let latents = posterior_points(
         &pf.posterior,
         args.samples,
@@ -962,7 +1032,7 @@ pub fn predict(args: &PredictArgs) -> Result<Vec<Prediction>, ByodError> {
     let schema = Schema::of(&tm.spec, &args.model)?;
     let data = Dataset::load(&args.data, &schema, OutcomeRule::Optional)?;
     data.require_rows()?;
-    let samples = positive("samples", args.samples)?;
+    let samples = count("samples", args.samples, limits::POSTERIOR_DRAWS)?;
     let ids = match &pf {
         Some((pf, _)) => IdMap::with_new(&tm.objects, &pf.object),
         None => IdMap::training(&tm.objects),
@@ -1037,6 +1107,34 @@ mod tests {
     struct Cli {
         #[command(subcommand)]
         command: ByodCommand,
+    }
+
+    #[test]
+    fn count_options_are_refused_beyond_their_limits() {
+        let option = |r: Result<usize, ByodError>| match r {
+            Err(ByodError::Usage { option, .. }) => Some(option),
+            _ => None,
+        };
+        assert_eq!(count("mc-draws", 7, 7).unwrap(), 7);
+        assert_eq!(option(count("mc-draws", 8, 7)), Some("mc-draws"));
+        assert_eq!(option(count("mc-draws", 0, 7)), Some("mc-draws"));
+        let per_pass = limits::SAMPLES_PER_PASS;
+        assert_eq!(
+            samples_per_pass(16, per_pass / 16, "x").unwrap(),
+            per_pass / 16
+        );
+        for (batch, samples) in [(16, per_pass / 16 + 1), (1, per_pass + 1), (usize::MAX, 2)] {
+            assert_eq!(
+                option(samples_per_pass(batch, samples, "x")),
+                Some("latent-samples"),
+                "{batch} × {samples}"
+            );
+        }
+        assert_eq!(option(samples_per_pass(16, 0, "x")), Some("latent-samples"));
+        let values = limits::PARTICLE_VALUES;
+        assert!(particle_values(values / 2, 2).is_ok());
+        assert!(particle_values(values / 2 + 1, 2).is_err());
+        assert!(particle_values(usize::MAX, 2).is_err());
     }
 
     #[test]

@@ -54,7 +54,7 @@ pub struct ReproduceArgs {
     /// Domains to run.
     #[arg(long, value_enum, default_value = "all")]
     pub domain: DomainChoice,
-    /// Adaptation/testing runs per strategy.
+    /// Adaptation/testing runs per strategy (at most 10 000).
     #[arg(long, default_value_t = 20)]
     pub runs: usize,
     /// A reduced configuration that still shows the effects (≤ 10 minutes here).
@@ -66,7 +66,7 @@ pub struct ReproduceArgs {
     /// Master seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Worker threads (default: all cores).
+    /// Worker threads (default: all cores; at most 1024).
     #[arg(long)]
     pub threads: Option<usize>,
     /// Output directory.
@@ -118,6 +118,35 @@ pub enum ReproduceError {
     /// An experiment failed.
     #[error("{0}")]
     Experiment(String),
+    /// A command-line option has an invalid value.
+    #[error("option --{option}: {reason}")]
+    Usage {
+        /// The option's long name.
+        option: &'static str,
+        /// Why the value is invalid.
+        reason: String,
+    },
+}
+
+/// The most `--runs` accepted: the job list is allocated up front (the paper uses 20).
+pub const MAX_RUNS: usize = 10_000;
+/// The most `--threads` accepted: every one is an OS thread with its own stack, and results do
+/// not depend on the count.
+pub const MAX_THREADS: usize = 1024;
+
+/// Refuses `--runs` and `--threads` beyond [`MAX_RUNS`] and [`MAX_THREADS`].
+fn check_counts(args: &ReproduceArgs) -> Result<(), ReproduceError> {
+    let too_many = |option, v: usize, max| ReproduceError::Usage {
+        option,
+        reason: format!("{v} is more than the {max} supported"),
+    };
+    if args.runs > MAX_RUNS {
+        return Err(too_many("runs", args.runs, MAX_RUNS));
+    }
+    match args.threads {
+        Some(t) if t > MAX_THREADS => Err(too_many("threads", t, MAX_THREADS)),
+        _ => Ok(()),
+    }
 }
 
 fn experiment<E: std::fmt::Display>(context: &str) -> impl FnOnce(E) -> ReproduceError + '_ {
@@ -140,6 +169,7 @@ pub struct ReproduceSummary {
 /// Runs (or merges) a reproduction.
 pub fn run(args: &ReproduceArgs) -> Result<ReproduceSummary, ReproduceError> {
     let start = Instant::now();
+    check_counts(args)?;
     let work = || -> Result<Results, ReproduceError> {
         if !args.merge.is_empty() {
             return merge(&args.merge);
