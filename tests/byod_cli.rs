@@ -850,3 +850,57 @@ fn the_tutorial_is_consistent_with_the_code_and_the_files() {
     }
     assert_eq!(commands, 8, "the tutorial's commands");
 }
+
+/// A graph network's pass grows with the square of a transition's objects: a transition too
+/// large for one sample's pass is a data error at its line, and a minibatch too large for one
+/// member's pass is a usage error naming the option to lower — before anything is allocated.
+#[test]
+fn graph_transitions_too_large_for_a_pass_are_refused_up_front() {
+    let tmp = TempDir::new("graph-limits");
+    let mut spec: Value =
+        serde_json::from_str(&std::fs::read_to_string(docs().join("stacking/spec.json")).unwrap())
+            .unwrap();
+    spec["features"]["objects"] = serde_json::json!({"min": 2});
+    spec["network"]["relation"] = "all_pairs".into();
+    let spec_path = tmp.join("spec.json");
+    std::fs::write(&spec_path, spec.to_string()).unwrap();
+    let tower = |n: usize, outcome: u8| {
+        let objects: Vec<Value> = (0..n)
+            .map(|i| {
+                serde_json::json!({"id": format!("b{i}"), "dx": 0.1, "dy": 0.1, "dz": 0.1,
+                    "x": 0.0, "y": 0.0, "z": 0.05 + 0.1 * i as f64})
+            })
+            .collect();
+        format!(
+            "{}\n",
+            serde_json::json!({"objects": objects, "outcome": outcome})
+        )
+    };
+    let data = tmp.join("towers.jsonl");
+    let mut args = TrainArgs::new(&spec_path, &data, tmp.join("model.json"));
+    args.quiet = true;
+    args.steps = Some(1);
+
+    // 300 objects: 89 700 messages of a 64-wide three-layer MLP, over 2²⁴ values per sample.
+    std::fs::write(&data, tower(3, 1) + &tower(300, 0)).unwrap();
+    let e = run_train(&args).unwrap_err();
+    assert_eq!(
+        located(&e),
+        ("towers.jsonl".into(), Some(2), "objects".into())
+    );
+    assert!(e.to_string().contains("300 objects"), "{e}");
+
+    // 150 objects fit one sample, but not 2 transitions × 10 latent samples in one pass.
+    std::fs::write(&data, tower(3, 1) + &tower(150, 0)).unwrap();
+    let e = run_train(&args).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            ByodError::Usage {
+                option: "latent-samples",
+                ..
+            }
+        ),
+        "{e}"
+    );
+}

@@ -845,3 +845,37 @@ fn latent_grid_default_is_the_full_batch() {
     net.forward_latent_grid(&p, &grid, &mut got);
     assert_eq!(got, want);
 }
+
+/// The per-sample tape sizes that the commands bound before a large pass: the throwing MLP's
+/// layers (4 → 16, 16 + 2 → 64, 64 + 2 → 2) store their inputs and outputs; a graph network's
+/// message count is that of the relation (enumerated with `sends`), and its tape is affine in
+/// the messages and the nodes, so quadratic in the objects.
+#[test]
+fn tape_values_count_every_layers_inputs_and_outputs() {
+    let mlp = throwing_net(Activation::Relu);
+    assert_eq!(mlp.tape_values(), (4 + 16) + (18 + 64) + (66 + 2));
+    for relation in [
+        Relation::AboveToBelow,
+        Relation::BelowToAbove,
+        Relation::AllPairs,
+    ] {
+        let net = stacking_net(8, 2, relation, Activation::Relu);
+        for n in 0..7 {
+            let pairs = (0..n)
+                .flat_map(|i| (0..n).map(move |j| (i, j)))
+                .filter(|&(i, j)| relation.sends(i, j))
+                .count();
+            assert_eq!(net.messages(n), pairs, "{relation:?}, {n} objects");
+        }
+        // Solve tape(n) = c + a·messages(n) + b·n from n = 0, 1, 2 (messages 0, 0, 1 or 2),
+        // then check it far out.
+        let c = net.tape_values(0);
+        let b = net.tape_values(1) - c;
+        let a = (net.tape_values(2) - c - 2 * b) / net.messages(2);
+        assert!(a > 0 && b > 0 && c > 0);
+        for n in [5, 40, 300] {
+            assert_eq!(net.tape_values(n), c + a * net.messages(n) + b * n);
+        }
+        assert_eq!(net.tape_values(usize::MAX), usize::MAX, "saturates");
+    }
+}

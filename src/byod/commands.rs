@@ -125,6 +125,44 @@ fn check_all(
         model
             .check_transition(i, t, Some(known))
             .map_err(|e| data_error(path, rows, e))?;
+        let values = model.net().tape_values(t.objects.len());
+        if values > limits::SAMPLE_VALUES {
+            return Err(ByodError::field(
+                path,
+                rows.get(i).map(|r| r.line),
+                "objects",
+                format!(
+                    "{} objects: one sample's pass through the network holds {values} values, \
+                     more than the {} supported",
+                    t.objects.len(),
+                    limits::SAMPLE_VALUES
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Checks that one pass over `samples` samples (`what`) of the largest transition of `ts`
+/// stays within [`limits::PASS_VALUES`]; `option` and `lower` say what to reduce.
+fn pass_values(
+    model: &Model,
+    ts: &[Transition],
+    samples: usize,
+    what: &str,
+    (option, lower): (&'static str, &str),
+) -> Result<(), ByodError> {
+    let largest = ts.iter().map(|t| t.objects.len()).max().unwrap_or(0);
+    let values = model.net().tape_values(largest).saturating_mul(samples);
+    if values > limits::PASS_VALUES {
+        return Err(ByodError::Usage {
+            option,
+            reason: format!(
+                "a pass over {what} of up to {largest} objects holds {values} values, more than \
+                 the {} supported; lower {lower}",
+                limits::PASS_VALUES
+            ),
+        });
     }
     Ok(())
 }
@@ -156,6 +194,14 @@ pub mod limits {
     pub const POSTERIOR_DRAWS: usize = 1 << 20;
     /// `suggest --mc-draws`: Monte Carlo draws per information-gain estimate.
     pub const MC_DRAWS: usize = 1 << 24;
+    /// Values one sample's pass through the network stores
+    /// ([`Architecture::tape_values`](ofm_dsl::network::Architecture::tape_values)): a graph
+    /// network's grow with the square of a transition's objects.
+    pub const SAMPLE_VALUES: usize = 1 << 24;
+    /// Values one pass stores over all its samples (a member's minibatch × latent samples in
+    /// training, the new object's transitions × latent samples in VI, the posterior points of
+    /// a prediction or an information-gain estimate): 1 GiB in `f64`.
+    pub const PASS_VALUES: usize = 1 << 27;
 }
 
 /// `v` if it lies in 1..=`max`.
@@ -375,6 +421,14 @@ pub fn run_train(args: &TrainArgs) -> Result<Value, ByodError> {
     let mut model = spec.build_with_seed(&args.spec, seed)?;
     check_all(&model, &data.path, &train_rows, &train, table.len())?;
     check_all(&model, &data.path, &val_rows, &val, table.len())?;
+    let batch = batch_size.min(train.len());
+    pass_values(
+        &model,
+        &train,
+        batch * latent_samples,
+        &format!("{batch} transitions × {latent_samples} latent samples"),
+        ("latent-samples", "--batch-size or --latent-samples"),
+    )?;
     if spec.normalise {
         let io = model.io();
         let norm = Normalisation::fit(
@@ -632,7 +686,15 @@ pub fn run_adapt(args: &AdaptArgs) -> Result<Value, ByodError> {
                 settings.config.latent_samples = s;
             }
             // Full-batch: every transition in each pass.
-            samples_per_pass(ts.len(), settings.config.latent_samples, "--latent-samples")?;
+            let samples = settings.config.latent_samples;
+            samples_per_pass(ts.len(), samples, "--latent-samples")?;
+            pass_values(
+                &tm.model,
+                &ts,
+                ts.len() * samples,
+                &format!("{} transitions × {samples} latent samples", ts.len()),
+                ("latent-samples", "--latent-samples"),
+            )?;
             if settings.steps + settings.anneal_steps == 0 {
                 return Err(ByodError::Usage {
                     option: "steps",
@@ -832,6 +894,12 @@ pub fn suggest(args: &SuggestArgs) -> Result<Vec<Suggestion>, ByodError> {
         args.seed,
         &args.posterior,
     )?;
+    let option = match pf.posterior {
+        Posterior::Gaussian(_) => ("samples", "--samples"),
+        Posterior::Particles(_) => ("max-points", "--max-points"),
+    };
+    let what = format!("{} posterior points", latents.len());
+    pass_values(&tm.model, &ts, latents.len(), &what, option)?;
     let belief = Belief::latent(&tm.model, new_index, latents)
         .map_err(|e| ByodError::field(&args.posterior, None, "posterior", e.to_string()))?;
     let plan = belief
@@ -1051,6 +1119,14 @@ pub fn predict(args: &PredictArgs) -> Result<Vec<Prediction>, ByodError> {
         )?),
         None => None,
     };
+    let draws = points.as_ref().map_or(samples, |w| w.len().max(samples));
+    pass_values(
+        &tm.model,
+        &ts,
+        draws,
+        &format!("{draws} latent draws"),
+        ("samples", "--samples or --max-points"),
+    )?;
     let new_points = points.as_ref().map(|w| (tm.objects.len(), w));
     let mut predictions = Vec::with_capacity(ts.len());
     for (i, (t, row)) in ts.iter().zip(&data.rows).enumerate() {

@@ -31,6 +31,17 @@ impl From<GraphNet> for Architecture {
     }
 }
 
+impl Architecture {
+    /// Scalars one sample of `n_objects` objects stores in a batched pass
+    /// ([`Mlp::tape_values`], [`GraphNet::tape_values`]).
+    pub fn tape_values(&self, n_objects: usize) -> usize {
+        match self {
+            Architecture::Mlp(n) => n.tape_values(),
+            Architecture::Graph(n) => n.tape_values(n_objects),
+        }
+    }
+}
+
 impl Network for Architecture {
     fn io(&self) -> IoDims {
         match self {

@@ -156,6 +156,35 @@ impl GraphNet {
         self.dims.as_ref()
     }
 
+    /// Messages one round sends between `n_objects` objects under the relation.
+    pub fn messages(&self, n_objects: usize) -> usize {
+        let pairs = n_objects.saturating_mul(n_objects.saturating_sub(1));
+        match self.relation {
+            Relation::AllPairs => pairs,
+            Relation::AboveToBelow | Relation::BelowToAbove => pairs / 2,
+        }
+    }
+
+    /// Scalars the batched pass stores for one sample of `n_objects` objects: every layer's
+    /// input and output, per message for the message MLPs and per node for the updates. It
+    /// grows with the square of the object count; a pass over `n` samples holds about `n`
+    /// times this (the adjoint as much again), which is what callers bound before allocating a
+    /// large batch. Saturates at `usize::MAX`.
+    pub fn tape_values(&self, n_objects: usize) -> usize {
+        let values = |layers: &[Layer]| -> usize {
+            layers
+                .iter()
+                .map(|l| l.dense.inputs + l.dense.outputs)
+                .sum()
+        };
+        let plan = self.plan();
+        let edges = self.messages(n_objects);
+        plan.rounds.iter().fold(values(&plan.readout), |acc, r| {
+            acc.saturating_add(edges.saturating_mul(values(&r.message)))
+                .saturating_add(n_objects.saturating_mul(values(&r.update)))
+        })
+    }
+
     /// Input width of a node, `object_features + latent + globals`.
     fn node_width(&self) -> usize {
         let d = self.io();

@@ -142,6 +142,16 @@ impl Mlp {
         self.dims.as_ref()
     }
 
+    /// Scalars one sample's batched pass stores: every layer's input and output. A pass over
+    /// `n` samples holds about `n` times this (the adjoint as much again), which is what
+    /// callers bound before allocating a large batch.
+    pub fn tape_values(&self) -> usize {
+        self.layers()
+            .iter()
+            .map(|l| l.dense.inputs + l.dense.outputs)
+            .sum()
+    }
+
     /// `(objects, latent rows re-injected into later layers, first layer's input width)`.
     fn shape(&self) -> (usize, usize, usize) {
         let d = self.io();
