@@ -182,8 +182,8 @@ fn positive(option: &'static str, v: usize) -> Result<usize, ByodError> {
 ///
 /// Each sizes buffers that are allocated at once. Far beyond the paper's settings (10 latent
 /// samples per transition, 1000 particles, 256 draws) an allocation would fail, which aborts
-/// the process; the commands refuse such values with an error instead. The bounds leave three
-/// orders of magnitude above the defaults.
+/// the process; the commands refuse such values with an error instead. Each bound is at least
+/// three orders of magnitude above the defaults.
 pub mod limits {
     /// Latent samples drawn in one member's pass: min(--batch-size, transitions) ×
     /// --latent-samples (VI adaptation is full-batch: all the new object's transitions).
@@ -411,8 +411,9 @@ pub fn run_train(args: &TrainArgs) -> Result<Value, ByodError> {
     let train: Vec<Transition> = train_idx.iter().map(|&i| all[i].clone()).collect();
     let val: Vec<Transition> = val_idx.iter().map(|&i| all[i].clone()).collect();
     let train_rows: Vec<&Row> = train_idx.iter().map(|&i| &data.rows[i]).collect();
+    let batch = batch_size.min(train.len());
     let latent_samples = samples_per_pass(
-        batch_size.min(train.len()),
+        batch,
         args.latent_samples,
         "--batch-size or --latent-samples",
     )?;
@@ -421,7 +422,6 @@ pub fn run_train(args: &TrainArgs) -> Result<Value, ByodError> {
     let mut model = spec.build_with_seed(&args.spec, seed)?;
     check_all(&model, &data.path, &train_rows, &train, table.len())?;
     check_all(&model, &data.path, &val_rows, &val, table.len())?;
-    let batch = batch_size.min(train.len());
     pass_values(
         &model,
         &train,
