@@ -230,9 +230,17 @@ fn vi_and_smc_are_bit_identical_for_one_and_two_threads() {
     let p = problem();
     let model = conjugate::model(2, p.sigma).unwrap();
     let data = conjugate::transitions(&p);
-    let run = || {
-        let (q, _) = adapt_vi(&model, &data, 0, &ViSettings::default(), None).unwrap();
-        let s = adapt_smc(&model, &data, 0, &SmcSettings::default(), 11).unwrap();
+    let run = |progress: bool| {
+        let vi = ViSettings {
+            progress,
+            ..ViSettings::default()
+        };
+        let smc = SmcSettings {
+            progress,
+            ..SmcSettings::default()
+        };
+        let (q, _) = adapt_vi(&model, &data, 0, &vi, None).unwrap();
+        let s = adapt_smc(&model, &data, 0, &smc, 11).unwrap();
         (q, serde_json::to_string(&s).unwrap())
     };
     let pool = |k| {
@@ -241,9 +249,11 @@ fn vi_and_smc_are_bit_identical_for_one_and_two_threads() {
             .build()
             .unwrap()
     };
-    let one = pool(1).install(run);
-    let two = pool(2).install(run);
+    let one = pool(1).install(|| run(false));
+    let two = pool(2).install(|| run(false));
     assert_eq!(one, two);
+    // The progress bars only display.
+    assert_eq!(pool(2).install(|| run(true)), one);
 }
 
 #[test]

@@ -5,7 +5,9 @@ use crate::engine::{RunError, Runner};
 use crate::ensemble_target::EnsembleTarget;
 use crate::predictive::WeightedLatents;
 use crate::smc::{DiagonalGaussian, Ibis, MoveConfig, SmcError, SmcState};
+use crate::target::LatentTarget;
 use crate::train::{TrainConfig, TrainEngine, TrainError, TrainState};
+use indicatif::{ProgressBar, ProgressStyle};
 use ofm_dsl::distributions::DiagNormal;
 use ofm_dsl::model::{DataError, Model, Transition};
 use ofm_dsl::network::Network;
@@ -42,6 +44,10 @@ pub struct ViSettings {
     pub anneal_factor: f64,
     /// The engine's settings (θ is frozen regardless of `train_theta`).
     pub config: TrainConfig,
+    /// Show a progress bar per phase on stderr (hidden when stderr is not a terminal).
+    /// Display only: not serialised, no effect on the result.
+    #[serde(default, skip_serializing)]
+    pub progress: bool,
 }
 
 impl Default for ViSettings {
@@ -57,6 +63,7 @@ impl Default for ViSettings {
                 train_theta: false,
                 ..TrainConfig::default()
             },
+            progress: false,
         }
     }
 }
@@ -79,6 +86,7 @@ pub fn adapt_vi<N: Network, L: Likelihood>(
     }
     let mut state = Runner::new(&engine)
         .max_steps(settings.steps as u64)
+        .progress(settings.progress)
         .run(state)?
         .state;
     if settings.anneal_steps > 0 {
@@ -87,6 +95,7 @@ pub fn adapt_vi<N: Network, L: Likelihood>(
         let slow = TrainEngine::adaptation(model, data, new_object, annealed)?;
         state = Runner::new(&slow)
             .max_steps(settings.anneal_steps as u64)
+            .progress(settings.progress)
             .run(state)?
             .state;
     }
@@ -119,6 +128,10 @@ pub struct SmcSettings {
     pub ess_threshold: f64,
     /// MCMC sweeps after each resampling.
     pub moves: usize,
+    /// Show a progress bar over the observations on stderr (hidden when stderr is not a
+    /// terminal). Display only: not serialised, no effect on the result.
+    #[serde(default, skip_serializing)]
+    pub progress: bool,
 }
 
 impl Default for SmcSettings {
@@ -127,6 +140,7 @@ impl Default for SmcSettings {
             particles: 1000,
             ess_threshold: 0.5,
             moves: 3,
+            progress: false,
         }
     }
 }
@@ -159,7 +173,32 @@ pub fn adapt_smc<N: Network, L: Likelihood>(
     let target = EnsembleTarget::new(model, data, new_object)?;
     let ibis = settings.engine(model)?;
     let mut state = ibis.init(&target, seed)?;
-    ibis.update_all(&mut state, &target)?;
+    let bar = if settings.progress {
+        ProgressBar::new(data.len() as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    // The template is a constant known to parse; keep the default style rather than panic.
+    if let Ok(style) =
+        ProgressStyle::with_template("{bar:30} {pos}/{len} observations [{elapsed_precise}] {msg}")
+    {
+        bar.set_style(style);
+    }
+    let mut resamplings = 0;
+    while state.n_absorbed() < target.n_observations() {
+        match ibis.update(&mut state, &target) {
+            Ok(record) => {
+                resamplings += usize::from(record.resampled);
+                bar.set_position(state.n_absorbed() as u64);
+                bar.set_message(format!("ess={:.0} resamplings={resamplings}", record.ess));
+            }
+            Err(e) => {
+                bar.abandon_with_message(e.to_string());
+                return Err(e.into());
+            }
+        }
+    }
+    bar.finish();
     Ok(state)
 }
 

@@ -1,7 +1,8 @@
 //! The `train`, `adapt`, `suggest` and `predict` commands: clap argument structs and `run_*`
 //! functions. `train` and `adapt` return a JSON summary (and write a file); `suggest` and
 //! `predict` write JSON Lines to the writer they are given. Progress goes to stderr only
-//! (`train`'s progress bar, off with `--quiet`, hidden when stderr is not a terminal).
+//! (`train`'s and `adapt`'s progress bars, off with `--quiet`, hidden when stderr is not a
+//! terminal).
 
 use super::ByodError;
 use super::data::{Dataset, IdMap, OutcomeRule, Row, Schema};
@@ -589,6 +590,9 @@ pub struct AdaptArgs {
     /// VI: latent samples per transition [default: 16].
     #[arg(long)]
     pub latent_samples: Option<usize>,
+    /// No progress bar on stderr.
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 impl AdaptArgs {
@@ -612,6 +616,7 @@ impl AdaptArgs {
             anneal_steps: None,
             lr: None,
             latent_samples: None,
+            quiet: false,
         }
     }
 }
@@ -702,6 +707,7 @@ pub fn run_adapt(args: &AdaptArgs) -> Result<Value, ByodError> {
                 });
             }
             settings.config.seed = args.seed;
+            settings.progress = !args.quiet;
             let (q, _) = adapt_vi(&tm.model, &ts, new_index, &settings, None).map_err(locate)?;
             let summary = json!({
                 "mean": q.mean(),
@@ -723,6 +729,7 @@ pub fn run_adapt(args: &AdaptArgs) -> Result<Value, ByodError> {
             if let Some(t) = args.ess_threshold {
                 settings.ess_threshold = t;
             }
+            settings.progress = !args.quiet;
             let state =
                 adapt_smc(&tm.model, &ts, new_index, &settings, args.seed).map_err(locate)?;
             let w = particles_of(&state)?;
