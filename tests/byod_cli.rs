@@ -175,7 +175,7 @@ fn throwing_files_round_trip_every_command() {
     huge.particles = Some(limits::PARTICLE_VALUES / 2 + 1);
     assert_eq!(refused(run_adapt(&huge)), "particles");
     let mut huge = vi.clone();
-    huge.latent_samples = Some(limits::SAMPLES_PER_PASS / 6 + 1);
+    huge.latent_samples = Some(limits::PASS_VALUES / 6 + 1);
     assert_eq!(refused(run_adapt(&huge)), "latent-samples");
     let mut huge = train.clone();
     huge.latent_samples = usize::MAX;

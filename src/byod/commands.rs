@@ -156,11 +156,12 @@ fn pass_values(
     let largest = ts.iter().map(|t| t.objects.len()).max().unwrap_or(0);
     let values = model.net().tape_values(largest).saturating_mul(samples);
     if values > limits::PASS_VALUES {
+        let each = if largest == 1 { "" } else { "s" };
         return Err(ByodError::Usage {
             option,
             reason: format!(
-                "a pass over {what} of up to {largest} objects holds {values} values, more than \
-                 the {} supported; lower {lower}",
+                "a pass over {what} (up to {largest} object{each} each) holds {values} values, \
+                 more than the {} supported; lower {lower}",
                 limits::PASS_VALUES
             ),
         });
@@ -183,12 +184,11 @@ fn positive(option: &'static str, v: usize) -> Result<usize, ByodError> {
 ///
 /// Each sizes buffers that are allocated at once. Far beyond the paper's settings (10 latent
 /// samples per transition, 1000 particles, 256 draws) an allocation would fail, which aborts
-/// the process; the commands refuse such values with an error instead. Each bound is at least
-/// three orders of magnitude above the defaults.
+/// the process; the commands refuse such values with an error instead. The count bounds are
+/// at least three orders of magnitude above the defaults; [`PASS_VALUES`](limits::PASS_VALUES)
+/// is about 200 × the stacking model's default training pass (16 transitions × 10 latent
+/// samples of 5-object towers: 681 280 values) and 4900 × the throwing model's.
 pub mod limits {
-    /// Latent samples drawn in one member's pass: min(--batch-size, transitions) ×
-    /// --latent-samples (VI adaptation is full-batch: all the new object's transitions).
-    pub const SAMPLES_PER_PASS: usize = 1 << 20;
     /// SMC particle coordinates: --particles × the latent dimension.
     pub const PARTICLE_VALUES: usize = 1 << 25;
     /// `suggest --samples` and `predict --samples`: latent draws per posterior or transition.
@@ -227,23 +227,6 @@ fn particle_values(particles: usize, dim: usize) -> Result<(), ByodError> {
                 "{particles} particles × {dim} latent dimensions is more than the {} particle \
                  coordinates supported",
                 limits::PARTICLE_VALUES
-            ),
-        }),
-    }
-}
-
-/// `latent_samples` if `batch` transitions × `latent_samples` stay within
-/// [`limits::SAMPLES_PER_PASS`]; `lower` names what to reduce.
-fn samples_per_pass(batch: usize, latent_samples: usize, lower: &str) -> Result<usize, ByodError> {
-    let latent_samples = positive("latent-samples", latent_samples)?;
-    match batch.checked_mul(latent_samples) {
-        Some(n) if n <= limits::SAMPLES_PER_PASS => Ok(latent_samples),
-        _ => Err(ByodError::Usage {
-            option: "latent-samples",
-            reason: format!(
-                "{batch} transitions × {latent_samples} samples per member pass is more than the \
-                 {} supported; lower {lower}",
-                limits::SAMPLES_PER_PASS
             ),
         }),
     }
@@ -383,7 +366,7 @@ pub fn run_train(args: &TrainArgs) -> Result<Value, ByodError> {
         });
     }
     let batch_size = positive("batch-size", args.batch_size)?;
-    positive("latent-samples", args.latent_samples)?;
+    let latent_samples = positive("latent-samples", args.latent_samples)?;
     if args.patience == 0 {
         return Err(ByodError::Usage {
             option: "patience",
@@ -413,11 +396,6 @@ pub fn run_train(args: &TrainArgs) -> Result<Value, ByodError> {
     let val: Vec<Transition> = val_idx.iter().map(|&i| all[i].clone()).collect();
     let train_rows: Vec<&Row> = train_idx.iter().map(|&i| &data.rows[i]).collect();
     let batch = batch_size.min(train.len());
-    let latent_samples = samples_per_pass(
-        batch,
-        args.latent_samples,
-        "--batch-size or --latent-samples",
-    )?;
     let val_rows: Vec<&Row> = val_idx.iter().map(|&i| &data.rows[i]).collect();
 
     let mut model = spec.build_with_seed(&args.spec, seed)?;
@@ -426,7 +404,7 @@ pub fn run_train(args: &TrainArgs) -> Result<Value, ByodError> {
     pass_values(
         &model,
         &train,
-        batch * latent_samples,
+        batch.saturating_mul(latent_samples),
         &format!("{batch} transitions × {latent_samples} latent samples"),
         ("latent-samples", "--batch-size or --latent-samples"),
     )?;
@@ -688,15 +666,14 @@ pub fn run_adapt(args: &AdaptArgs) -> Result<Value, ByodError> {
                 settings.config.latent_optimizer = adam("lr", lr)?;
             }
             if let Some(s) = args.latent_samples {
-                settings.config.latent_samples = s;
+                settings.config.latent_samples = positive("latent-samples", s)?;
             }
             // Full-batch: every transition in each pass.
             let samples = settings.config.latent_samples;
-            samples_per_pass(ts.len(), samples, "--latent-samples")?;
             pass_values(
                 &tm.model,
                 &ts,
-                ts.len() * samples,
+                ts.len().saturating_mul(samples),
                 &format!("{} transitions × {samples} latent samples", ts.len()),
                 ("latent-samples", "--latent-samples"),
             )?;
@@ -1201,23 +1178,27 @@ mod tests {
         assert_eq!(count("mc-draws", 7, 7).unwrap(), 7);
         assert_eq!(option(count("mc-draws", 8, 7)), Some("mc-draws"));
         assert_eq!(option(count("mc-draws", 0, 7)), Some("mc-draws"));
-        let per_pass = limits::SAMPLES_PER_PASS;
-        assert_eq!(
-            samples_per_pass(16, per_pass / 16, "x").unwrap(),
-            per_pass / 16
-        );
-        for (batch, samples) in [(16, per_pass / 16 + 1), (1, per_pass + 1), (usize::MAX, 2)] {
-            assert_eq!(
-                option(samples_per_pass(batch, samples, "x")),
-                Some("latent-samples"),
-                "{batch} × {samples}"
-            );
-        }
-        assert_eq!(option(samples_per_pass(16, 0, "x")), Some("latent-samples"));
         let values = limits::PARTICLE_VALUES;
         assert!(particle_values(values / 2, 2).is_ok());
         assert!(particle_values(values / 2 + 1, 2).is_err());
         assert!(particle_values(usize::MAX, 2).is_err());
+        // The throwing model stores 170 values per sample (see `Mlp::tape_values`).
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/byod/throwing/spec.json");
+        let model = Spec::load(&root)
+            .unwrap()
+            .build_with_seed(&root, 0)
+            .unwrap();
+        let most = limits::PASS_VALUES / 170;
+        let pass = |samples| pass_values(&model, &[], samples, "x", ("latent-samples", "y"));
+        assert!(pass(most).is_ok());
+        assert!(matches!(
+            pass(most + 1),
+            Err(ByodError::Usage {
+                option: "latent-samples",
+                ..
+            })
+        ));
+        assert!(pass(usize::MAX).is_err(), "saturates rather than wraps");
     }
 
     #[test]
