@@ -5,7 +5,6 @@ use crate::engine::{RunError, Runner};
 use crate::ensemble_target::EnsembleTarget;
 use crate::predictive::WeightedLatents;
 use crate::smc::{DiagonalGaussian, Ibis, MoveConfig, SmcError, SmcState};
-use crate::target::LatentTarget;
 use crate::train::{TrainConfig, TrainEngine, TrainError, TrainState};
 use indicatif::{ProgressBar, ProgressStyle};
 use ofm_dsl::distributions::DiagNormal;
@@ -185,18 +184,14 @@ pub fn adapt_smc<N: Network, L: Likelihood>(
         bar.set_style(style);
     }
     let mut resamplings = 0;
-    while state.n_absorbed() < target.n_observations() {
-        match ibis.update(&mut state, &target) {
-            Ok(record) => {
-                resamplings += usize::from(record.resampled);
-                bar.set_position(state.n_absorbed() as u64);
-                bar.set_message(format!("ess={:.0} resamplings={resamplings}", record.ess));
-            }
-            Err(e) => {
-                bar.abandon_with_message(e.to_string());
-                return Err(e.into());
-            }
-        }
+    let run = ibis.update_all_observed(&mut state, &target, |state, record| {
+        resamplings += usize::from(record.resampled);
+        bar.set_position(state.n_absorbed() as u64);
+        bar.set_message(format!("ess={:.0} resamplings={resamplings}", record.ess));
+    });
+    if let Err(e) = run {
+        bar.abandon_with_message(e.to_string());
+        return Err(e.into());
     }
     bar.finish();
     Ok(state)

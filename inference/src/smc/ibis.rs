@@ -317,9 +317,25 @@ impl<Q: InitialDistribution> Ibis<Q> {
         state: &mut SmcState,
         target: &T,
     ) -> Result<Vec<UpdateRecord>, SmcError> {
+        self.update_all_observed(state, target, |_, _| {})
+    }
+
+    /// [`update_all`](Ibis::update_all), calling `observe` with the state and the record after
+    /// every update (e.g. to report progress).
+    ///
+    /// # Errors
+    /// As [`Ibis::update`]; the state keeps the updates completed before the error.
+    pub fn update_all_observed<T: LatentTarget>(
+        &self,
+        state: &mut SmcState,
+        target: &T,
+        mut observe: impl FnMut(&SmcState, &UpdateRecord),
+    ) -> Result<Vec<UpdateRecord>, SmcError> {
         let mut records = Vec::new();
         while state.n_absorbed() < target.n_observations() {
-            records.push(self.update(state, target)?);
+            let record = self.update(state, target)?;
+            observe(state, &record);
+            records.push(record);
         }
         Ok(records)
     }
