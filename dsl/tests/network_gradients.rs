@@ -736,6 +736,44 @@ fn binding_checks_dimensions() {
     assert_eq!(g.init(&mut rng(1)).len(), g.n_params());
 }
 
+/// Two objects with a 2-d latent each, two globals and one feature per object.
+fn grid_dims(outputs: usize) -> IoDims {
+    IoDims {
+        globals: 2,
+        object_features: 1,
+        latent: 2,
+        objects: ObjectCount::Exactly(2),
+        outputs,
+    }
+}
+
+/// `net`'s grid pass over `grid` against its full batch of pairs: the same sums in another order
+/// (f64: ≈ 1e-15 relative); in f32 both passes round at 6e-8 per value, as in the f32 test
+/// above.
+fn assert_grid_pass_is_the_batch(
+    net: &Mlp,
+    p: &[f64],
+    grid: &ofm_dsl::network::LatentGrid<'_>,
+    precision: Precision,
+    what: &str,
+) {
+    let (mut want, mut got) = (Vec::new(), Vec::new());
+    net.forward_batch(p, &grid.to_batch(), &mut want);
+    net.forward_latent_grid(p, grid, &mut got);
+    assert_eq!(got.len(), want.len());
+    let tol = if precision == Precision::F64 {
+        1e-12
+    } else {
+        1e-5
+    };
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert!(
+            (g - w).abs() <= tol * w.abs().max(1.0),
+            "{what} output {i}: {g} vs {w}"
+        );
+    }
+}
+
 /// The latent-grid pass — each layer's context and latent terms computed once — gives the
 /// outputs of the full batch of pairs, for every activation, with and without re-injection,
 /// for output widths on both sides of the few-rows kernel, in both precisions, and for
@@ -759,13 +797,7 @@ fn latent_grid_pass_equals_the_full_batch() {
     .into_iter()
     .enumerate()
     {
-        let dims = IoDims {
-            globals: 2,
-            object_features: 1,
-            latent: 2,
-            objects: ObjectCount::Exactly(2),
-            outputs,
-        };
+        let dims = grid_dims(outputs);
         let mut net = Mlp::new(hidden)
             .activation(act)
             .forward_precision(precision);
@@ -790,23 +822,7 @@ fn latent_grid_pass_equals_the_full_batch() {
             batch.sample(2 * 37 + 3).latents,
             &[latents[6], latents[7]].repeat(2)[..]
         );
-        let (mut want, mut got) = (Vec::new(), Vec::new());
-        net.forward_batch(&p, &batch, &mut want);
-        net.forward_latent_grid(&p, &grid, &mut got);
-        assert_eq!(got.len(), want.len());
-        // The same sums in another order (f64: ≈ 1e-15 relative); in f32 both passes round at
-        // 6e-8 per value, as in the f32 test above.
-        let tol = if precision == Precision::F64 {
-            1e-12
-        } else {
-            1e-5
-        };
-        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-            assert!(
-                (g - w).abs() <= tol * w.abs().max(1.0),
-                "case {case} output {i}: {g} vs {w}"
-            );
-        }
+        assert_grid_pass_is_the_batch(&net, &p, &grid, precision, &format!("case {case}"));
         // Then a grid that leaves slot 0 unused, on the scratch the call above filled: no
         // term of the previous grid may leak into this one.
         let slots = vec![vec![1], vec![], vec![1], vec![1], vec![]];
@@ -815,14 +831,53 @@ fn latent_grid_pass_equals_the_full_batch() {
             slots: &slots,
             latents: &latents,
         };
-        net.forward_batch(&p, &grid.to_batch(), &mut want);
-        net.forward_latent_grid(&p, &grid, &mut got);
-        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-            assert!(
-                (g - w).abs() <= tol * w.abs().max(1.0),
-                "case {case}, slot 0 unused, output {i}: {g} vs {w}"
-            );
+        let what = format!("case {case}, slot 0 unused");
+        assert_grid_pass_is_the_batch(&net, &p, &grid, precision, &what);
+    }
+}
+
+/// On a chunk of nearby latents — an SMC cloud's chunk — most first-layer ReLUs keep their sign
+/// over the chunk and the grid pass folds them away (the blocked product of the folded second
+/// layer, or that product fused with a narrow output layer); the outputs stay those of the full
+/// batch, for one, two and three hidden layers, narrow and wide outputs, one or several varying
+/// slots, both precisions and a chunk that is not a whole number of vectors.
+#[test]
+fn latent_grid_pass_on_nearby_latents_equals_the_full_batch() {
+    let mut r = rng(41);
+    for (case, (reinject, hidden, outputs, precision)) in [
+        // Fused with the output layer.
+        (true, vec![16, 64], 2, Precision::F32),
+        (true, vec![16, 64], 2, Precision::F64),
+        (false, vec![12, 9], 1, Precision::F32),
+        // The folded product, then the remaining layers.
+        (true, vec![16, 20], 5, Precision::F32),
+        (true, vec![16, 20, 8], 2, Precision::F64),
+        (true, vec![16], 2, Precision::F32),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let dims = grid_dims(outputs);
+        let mut net = Mlp::new(hidden).forward_precision(precision);
+        if reinject {
+            net = net.reinject_latents();
         }
+        net.bind(&dims).unwrap();
+        let p = params_for(&net, &mut r);
+        let contexts = batch_for(&dims, 5, &[2], &mut r);
+        let slots = vec![vec![0], vec![1], vec![0, 1], vec![], vec![1]];
+        // 45 latents within 0.02 of (0.4, −0.3).
+        let latents: Vec<f64> = uniform(&mut r, 45 * 2, 0.02)
+            .iter()
+            .enumerate()
+            .map(|(i, u)| [0.4, -0.3][i % 2] + u)
+            .collect();
+        let grid = ofm_dsl::network::LatentGrid {
+            contexts: &contexts,
+            slots: &slots,
+            latents: &latents,
+        };
+        assert_grid_pass_is_the_batch(&net, &p, &grid, precision, &format!("case {case}"));
     }
 }
 

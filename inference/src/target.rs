@@ -27,8 +27,10 @@ pub trait LatentTarget: Sync {
     /// `out[p] = Σ_{t ∈ range} log p(y_t | z_p)`. Default: loops over `log_likelihood`.
     ///
     /// Implementors may override this to evaluate many particles at once (one batched network
-    /// pass); the engines call it on contiguous chunks of particles, so the value for a particle
-    /// must not depend on which other particles share its batch.
+    /// pass). The engines call it on chunks of nearby particles whose make-up is a function of
+    /// the particles alone (never of the thread count), so the value for a particle may depend
+    /// on the other particles of its batch through rounding only: a network's grid pass, for
+    /// one, skips the ReLUs that keep their sign over the batch.
     fn log_likelihood_batch(&self, particles: &[f64], range: Range<usize>, out: &mut [f64]) {
         let d = self.dim();
         if d == 0 {

@@ -4,7 +4,9 @@
 //! The floor is the benchmarked computation's multiply–add count divided by the measured peak of
 //! all threads: no implementation of the same arithmetic in that precision can be faster on this
 //! machine. For the SMC update it is given both for the plain computation (every forward pass in
-//! full, f64) and for the one ofm runs (the latent-grid pass in f32).
+//! full, f64) and for the dense latent-grid pass in f32. The pass ofm runs also skips the ReLUs
+//! that keep their sign over a chunk of nearby particles, work that depends on the particles, so
+//! the update can run below that floor: there the ratio compares with the dense pass.
 
 use super::train::throwing_model;
 use ofm_dsl::network::Network;
@@ -76,9 +78,11 @@ fn macs_per_forward() -> usize {
         .sum()
 }
 
-/// Multiply–adds per (particle, observation) pair of the latent-grid pass that SMC runs: only
-/// the weights on the previous hidden layer are per pair (the first layer's and the latent
-/// columns' terms are computed once per observation or per particle).
+/// Multiply–adds per (particle, observation) pair of the dense latent-grid pass: only the
+/// weights on the previous hidden layer are per pair (the first layer's and the latent columns'
+/// terms are computed once per observation or per particle). The pass SMC runs also skips the
+/// first layer's ReLUs that keep their sign over a chunk of particles, which this count, fixed
+/// by the network's shape, does not see: the update can run under the floor it implies.
 fn macs_per_grid_pair() -> usize {
     let model = throwing_model();
     let widths: Vec<usize> = model
@@ -122,8 +126,8 @@ fn train_step_flops() -> f64 {
     (2 * 3 * macs_per_forward() * 10 * 16 * 10) as f64
 }
 
-/// FLOPs of `bench smc-update`'s update as ofm computes it (the latent-grid pass): 1000
-/// particles × 10 members × (1 new observation + a move over all 21).
+/// FLOPs of `bench smc-update`'s update in the dense latent-grid pass: 1000 particles × 10
+/// members × (1 new observation + a move over all 21).
 fn smc_update_grid_flops() -> f64 {
     (2 * macs_per_grid_pair() * 1000 * 10 * (1 + 21)) as f64
 }
@@ -141,7 +145,7 @@ pub enum Workload {
 }
 
 impl Workload {
-    /// FLOPs of the computation as ofm runs it.
+    /// FLOPs of the computation as ofm runs it (for the SMC update, without the skipped ReLUs).
     fn flops(self) -> f64 {
         match self {
             Workload::TrainStep => train_step_flops(),

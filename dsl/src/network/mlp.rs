@@ -5,6 +5,7 @@ use super::activation::Activation;
 use super::aligned::Aligned;
 use super::blocked::{self, Epilogue};
 use super::dense::{Dense, Layer, Stack, Tape};
+use super::fold::{self, FoldedSecondLayer, FusedOutput, TwoLayers};
 use super::kernel::{self, Real};
 use super::{
     Batch, BatchGrads, BindError, IoDims, LatentGrid, Network, ObjectCount, ParamLayout, Precision,
@@ -240,6 +241,8 @@ struct GridScratch<T> {
     /// Hidden layers at one context, ping-pong, `width × n_latents`.
     hidden: Aligned<T>,
     next: Aligned<T>,
+    /// The second layer with the first layer's settled ReLUs folded away.
+    fold: FoldedSecondLayer<T>,
 }
 
 thread_local! {
@@ -443,11 +446,124 @@ impl Mlp {
                 }
             }
         }
+        // Where the first layer is a ReLU, the second layer's product can skip the first
+        // layer's rows that keep their sign over the chunk (see `fold`).
+        let two_layers = (layers.len() >= 2 && layers[0].act == super::Activation::Relu && d > 0)
+            .then(|| {
+                let (first, second) = (&layers[0], &layers[1]);
+                TwoLayers {
+                    first: first
+                        .dense
+                        .weights(&params[first.offset..first.offset + first.dense.n_params()]),
+                    first_stride: first.dense.inputs,
+                    first_latent_col: g + kf,
+                    second: second
+                        .dense
+                        .weights(&params[second.offset..second.offset + second.dense.n_params()]),
+                    second_stride: second.dense.inputs,
+                    second_latent_col: (extra > 0).then(|| second.dense.inputs - extra),
+                    widths: (first.dense.outputs, second.dense.outputs),
+                }
+            });
+        // A ReLU second layer followed by a narrow output layer runs fused with it.
+        let fused = two_layers.is_some()
+            && layers.len() == 3
+            && layers[1].act == super::Activation::Relu
+            && io.outputs <= fold::FUSED_OUTPUTS;
+        let padded = if fused {
+            n_z.next_multiple_of(fold::PAD)
+        } else {
+            n_z
+        };
+        if let Some(two) = &two_layers {
+            s.fold.start(two, &s.latents, (d, n_z, padded));
+            let block_len = two.widths.0 * n_z;
+            for &block in &latent_of {
+                let slots = if block < k {
+                    std::slice::from_ref(&block)
+                } else if block < zero_block {
+                    sums[block - k]
+                } else {
+                    continue;
+                };
+                let terms = &s.terms[0].latent[block * block_len..(block + 1) * block_len];
+                s.fold.register_block(two, block, slots, terms);
+            }
+        }
         // The per-pair part one context at a time, so that a layer's activations stay in cache
         // and its terms are added as the product stores them.
         let o = io.outputs;
         for (t, &block) in latent_of.iter().enumerate() {
-            for (l, (layer, terms)) in layers.iter().zip(&s.terms).enumerate() {
+            let mut first_layer = 0;
+            if let Some(two) = &two_layers {
+                let (m0, m1) = two.widths;
+                let contexts = (&s.terms[0].context[t..], &s.terms[1].context[t..], n_t);
+                let latent0 = &s.terms[0].latent[block * m0 * n_z..(block + 1) * m0 * n_z];
+                if let Some(inner) = s.fold.plan(two, block, contexts, latent0) {
+                    if fused {
+                        let (w, bias, inputs) = s.fold.product(inner);
+                        let out_layer = &layers[2];
+                        if s.next.len() < o * padded {
+                            s.next.resize(o * padded, T::ZERO);
+                        }
+                        FusedOutput {
+                            m1,
+                            n: padded,
+                            k: inner,
+                            weights: w,
+                            bias,
+                            inputs,
+                            w2: out_layer.dense.weights(
+                                &params[out_layer.offset
+                                    ..out_layer.offset + out_layer.dense.n_params()],
+                            ),
+                            w2_stride: out_layer.dense.inputs,
+                            outputs: o,
+                            out: &mut s.next[..o * padded],
+                        }
+                        .run();
+                        // The output layer's context and latent terms, summed first as the
+                        // grid epilogue sums them.
+                        let terms = &s.terms[2];
+                        let latent = &terms.latent[block * o * n_z..(block + 1) * o * n_z];
+                        if s.hidden.len() < o * n_z {
+                            s.hidden.resize(o * n_z, T::ZERO);
+                        }
+                        for r in 0..o {
+                            let c = terms.context[r * n_t + t];
+                            let product = &s.next[r * padded..r * padded + n_z];
+                            let row = &mut s.hidden[r * n_z..(r + 1) * n_z];
+                            for ((y, &x), &l) in row.iter_mut().zip(product).zip(&latent[r * n_z..])
+                            {
+                                *y = x + (c + l);
+                            }
+                        }
+                        kernel::activate(out_layer.act, &mut s.hidden[..o * n_z]);
+                        first_layer = 3;
+                    } else {
+                        if s.hidden.len() < m1 * n_z {
+                            s.hidden.resize(m1 * n_z, T::ZERO);
+                        }
+                        let (w, bias, inputs) = s.fold.product(inner);
+                        let relu = layers[1].act == super::Activation::Relu;
+                        blocked::gemm(
+                            m1,
+                            n_z,
+                            inner,
+                            kernel::Strided::transposed(w, m1),
+                            inputs,
+                            &mut s.hidden[..m1 * n_z],
+                            false,
+                            Epilogue::Bias { bias, relu },
+                        );
+                        if !relu {
+                            kernel::activate(layers[1].act, &mut s.hidden[..m1 * n_z]);
+                        }
+                        first_layer = 2;
+                    }
+                }
+            }
+            for (l, (layer, terms)) in layers.iter().zip(&s.terms).enumerate().skip(first_layer) {
                 let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
                 let w = layer
                     .dense
@@ -614,8 +730,11 @@ impl Network for Mlp {
 
     /// Per layer, the context-only and latent-only parts of the pre-activation are computed once
     /// per context and once per latent; only the product with the previous hidden layer is per
-    /// pair. Values agree with [`forward_batch`](Network::forward_batch) up to the rounding of
-    /// the reordered sums.
+    /// pair. After a ReLU first layer, the second layer's product at each context skips the
+    /// first layer's units that keep their sign over all the grid's latents (the folded second
+    /// layer), and with an output layer of at most two rows runs fused with it, so a grid of
+    /// nearby latents costs less per pair. Values agree with
+    /// [`forward_batch`](Network::forward_batch) up to the rounding of the reordered sums.
     fn forward_latent_grid(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f64>) {
         with_scratch(|s| {
             let o = self.io().outputs;

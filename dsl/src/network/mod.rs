@@ -416,7 +416,7 @@ pub trait Network: Clone + Debug + Send + Sync {
     ///
     /// The default runs [`forward_batch`](Network::forward_batch) on the full batch. The MLP
     /// overrides it to compute each layer's context-only and latent-only terms once rather than
-    /// once per pair.
+    /// once per pair, and to skip the ReLUs that do not change sign over the grid's latents.
     fn forward_latent_grid(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f64>) {
         self.forward_batch(params, &grid.to_batch(), out);
     }
@@ -488,6 +488,7 @@ mod blocked;
 pub mod dense;
 pub mod ensemble;
 pub mod fallback;
+mod fold;
 pub mod graph;
 mod kernel;
 pub mod mlp;

@@ -373,11 +373,74 @@ pub(crate) fn batch_log_likelihood<T: LatentTarget + ?Sized>(
     range: Range<usize>,
     out: &mut [f64],
 ) -> Result<(), SmcError> {
-    particles
-        .par_chunks(BATCH * dim)
-        .zip(out.par_chunks_mut(BATCH))
-        .for_each(|(p, o)| target.log_likelihood_batch(p, range.clone(), o));
+    chunked_log_likelihood(target, particles, dim, range.clone(), out);
     check_likelihoods(out, range)
+}
+
+/// `out[p] = Σ_{t ∈ range} log p(y_t | z_p)` for every particle, unchecked: the particles in
+/// [`locality_order`], [`BATCH`] per call, in parallel.
+pub(crate) fn chunked_log_likelihood<T: LatentTarget + ?Sized>(
+    target: &T,
+    particles: &[f64],
+    dim: usize,
+    range: Range<usize>,
+    out: &mut [f64],
+) {
+    let order = locality_order(particles, dim);
+    let mut gathered = Vec::with_capacity(particles.len());
+    for &p in &order {
+        gathered.extend_from_slice(&particles[p * dim..(p + 1) * dim]);
+    }
+    let mut values = vec![0.0; order.len()];
+    gathered
+        .par_chunks(BATCH * dim)
+        .zip(values.par_chunks_mut(BATCH))
+        .for_each(|(p, o)| target.log_likelihood_batch(p, range.clone(), o));
+    for (&p, &v) in order.iter().zip(&values) {
+        out[p] = v;
+    }
+}
+
+/// The particles (rows of `particles`, `dim` wide) ordered so that each run of [`BATCH`] holds
+/// nearby ones: a k-d split, each cell halved at a multiple of `BATCH` along its widest
+/// coordinate, ties by index. A network target's batched pass skips the work its ReLUs do not
+/// vary within a batch, and a compact batch leaves most of them fixed. The order is a function
+/// of the particles alone, so results stay independent of the thread count.
+pub(crate) fn locality_order(particles: &[f64], dim: usize) -> Vec<usize> {
+    fn split(order: &mut [usize], particles: &[f64], dim: usize) {
+        if order.len() <= BATCH {
+            return;
+        }
+        let coordinate = |p: usize, axis: usize| particles[p * dim + axis];
+        let spread = |axis: usize| {
+            let (lo, hi) = order
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &p| {
+                    (lo.min(coordinate(p, axis)), hi.max(coordinate(p, axis)))
+                });
+            hi - lo
+        };
+        let axis = (0..dim)
+            .map(|axis| (axis, spread(axis)))
+            .fold((0, f64::NEG_INFINITY), |best, (axis, s)| {
+                if s > best.1 { (axis, s) } else { best }
+            })
+            .0;
+        let mid = (order.len() / 2).div_ceil(BATCH) * BATCH;
+        order.select_nth_unstable_by(mid, |&a, &b| {
+            coordinate(a, axis)
+                .total_cmp(&coordinate(b, axis))
+                .then(a.cmp(&b))
+        });
+        let (left, right) = order.split_at_mut(mid);
+        rayon::join(
+            || split(left, particles, dim),
+            || split(right, particles, dim),
+        );
+    }
+    let mut order: Vec<usize> = (0..particles.len() / dim).collect();
+    split(&mut order, particles, dim);
+    order
 }
 
 pub(crate) fn check_likelihoods(values: &[f64], range: Range<usize>) -> Result<(), SmcError> {

@@ -28,7 +28,8 @@ use serde::{Deserialize, Serialize};
 
 use super::summary::mean_and_covariance;
 use super::{
-    BATCH, Cloud, PartsAndGrad, SmcError, TemperedPosterior, batch_log_prior, particle_rng, stream,
+    Cloud, PartsAndGrad, SmcError, TemperedPosterior, batch_log_prior, chunked_log_likelihood,
+    particle_rng, stream,
 };
 use crate::target::LatentTarget;
 
@@ -403,12 +404,7 @@ fn random_walk_sweep<T: LatentTarget + ?Sized>(
     // A proposal outside the prior's support is rejected whatever its likelihood says, so only
     // the likelihoods of proposals with positive prior density are checked.
     let range = 0..density.n_observations();
-    proposals
-        .par_chunks(BATCH * d)
-        .zip(log_lik.par_chunks_mut(BATCH))
-        .for_each(|(p, o)| {
-            density.target().log_likelihood_batch(p, range.clone(), o);
-        });
+    chunked_log_likelihood(density.target(), &proposals, d, range.clone(), &mut log_lik);
     let mut accepted = 0;
     for p in 0..n {
         let (lp, ll) = (log_prior[p], log_lik[p]);
