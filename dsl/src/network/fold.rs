@@ -55,8 +55,8 @@ struct BlockWeights<T> {
 pub(crate) struct FoldedSecondLayer<T> {
     /// The second layer's weights on the first layer by columns, `m₀ × m₁`.
     columns: Vec<T>,
-    /// Per block of the grid pass: its weights, or `None` while unregistered or where a latent
-    /// term is NaN (the dense product then keeps ReLU's treatment of it).
+    /// Per block of the grid pass: `None` while unregistered, `Some(None)` where a latent term
+    /// is NaN (the dense product then keeps ReLU's treatment of it), else its weights.
     blocks: Vec<Option<Option<BlockWeights<T>>>>,
     /// The folded weights by columns, `k × m₁`: `d` latent columns, then the mixed rows'.
     weights: Aligned<T>,

@@ -438,7 +438,7 @@ pub(crate) fn locality_order(particles: &[f64], dim: usize) -> Vec<usize> {
             || split(right, particles, dim),
         );
     }
-    let mut order: Vec<usize> = (0..particles.len() / dim).collect();
+    let mut order: Vec<usize> = (0..particles.len().checked_div(dim).unwrap_or(0)).collect();
     split(&mut order, particles, dim);
     order
 }
@@ -925,6 +925,44 @@ pub fn step<M: FeynmanKac>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The locality order is a permutation whose runs of `BATCH` are all full but the last and
+    /// compact: on 1000 uniform points of the unit square each run's bounding box is a small
+    /// part of the square (a k-d cell of 64 points has about 1/16 of the area, so well under
+    /// 1/4; index order would give every run nearly the whole square).
+    #[test]
+    fn locality_order_is_a_permutation_into_compact_full_runs() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let n = 1000;
+        let points: Vec<f64> = (0..2 * n)
+            .map(|_| rand::RngExt::random::<f64>(&mut rng))
+            .collect();
+        let order = locality_order(&points, 2);
+        let mut sorted = order.clone();
+        sorted.sort_unstable();
+        assert_eq!(sorted, (0..n).collect::<Vec<_>>());
+        let area = |run: &[usize]| {
+            let extent = |axis: usize| {
+                let values = run.iter().map(|&p| points[2 * p + axis]);
+                values.clone().fold(f64::NEG_INFINITY, f64::max)
+                    - values.fold(f64::INFINITY, f64::min)
+            };
+            extent(0) * extent(1)
+        };
+        let runs: Vec<&[usize]> = order.chunks(BATCH).collect();
+        assert_eq!(runs.len(), n.div_ceil(BATCH));
+        for run in &runs {
+            assert!(
+                area(run) < 0.25,
+                "a run spans {:.3} of the square",
+                area(run)
+            );
+        }
+        assert!(area(&(0..BATCH).collect::<Vec<_>>()) > 0.8);
+        // The same particles give the same order; no particles, none.
+        assert_eq!(locality_order(&points, 2), order);
+        assert!(locality_order(&[], 2).is_empty());
+    }
 
     #[test]
     fn streams_differ_by_every_key_component() {
