@@ -145,7 +145,7 @@ pub enum Workload {
 }
 
 impl Workload {
-    /// FLOPs of the computation as ofm runs it (for the SMC update, without the skipped ReLUs).
+    /// FLOPs of the computation as ofm runs it (for the SMC update, as if no ReLU were skipped).
     fn flops(self) -> f64 {
         match self {
             Workload::TrainStep => train_step_flops(),
