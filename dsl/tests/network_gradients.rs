@@ -736,15 +736,30 @@ fn binding_checks_dimensions() {
     assert_eq!(g.init(&mut rng(1)).len(), g.n_params());
 }
 
-/// Two objects with a 2-d latent each, two globals and one feature per object.
-fn grid_dims(outputs: usize) -> IoDims {
-    IoDims {
+/// `net` (re-injecting latents when `reinject`) bound to two objects with a 2-d latent each,
+/// two globals and one feature per object, with its parameters, five contexts and their
+/// varying slots: one slot, the other, both, none, one.
+fn grid_case(
+    mut net: Mlp,
+    reinject: bool,
+    outputs: usize,
+    r: &mut ChaCha8Rng,
+) -> (Mlp, Vec<f64>, Batch, Vec<Vec<usize>>) {
+    let dims = IoDims {
         globals: 2,
         object_features: 1,
         latent: 2,
         objects: ObjectCount::Exactly(2),
         outputs,
+    };
+    if reinject {
+        net = net.reinject_latents();
     }
+    net.bind(&dims).unwrap();
+    let p = params_for(&net, r);
+    let contexts = batch_for(&dims, 5, &[2], r);
+    let slots = vec![vec![0], vec![1], vec![0, 1], vec![], vec![1]];
+    (net, p, contexts, slots)
 }
 
 /// `net`'s grid pass over `grid` against its full batch of pairs: the same sums in another order
@@ -797,17 +812,10 @@ fn latent_grid_pass_equals_the_full_batch() {
     .into_iter()
     .enumerate()
     {
-        let dims = grid_dims(outputs);
-        let mut net = Mlp::new(hidden)
+        let net = Mlp::new(hidden)
             .activation(act)
             .forward_precision(precision);
-        if reinject {
-            net = net.reinject_latents();
-        }
-        net.bind(&dims).unwrap();
-        let p = params_for(&net, &mut r);
-        let contexts = batch_for(&dims, 5, &[2], &mut r);
-        let slots = vec![vec![0], vec![1], vec![0, 1], vec![], vec![1]];
+        let (net, p, contexts, slots) = grid_case(net, reinject, outputs, &mut r);
         // 37 latents: two full 16-column blocks and a partial one.
         let latents = uniform(&mut r, 37 * 2, 1.5);
         let grid = ofm_dsl::network::LatentGrid {
@@ -857,15 +865,8 @@ fn latent_grid_pass_on_nearby_latents_equals_the_full_batch() {
     .into_iter()
     .enumerate()
     {
-        let dims = grid_dims(outputs);
-        let mut net = Mlp::new(hidden).forward_precision(precision);
-        if reinject {
-            net = net.reinject_latents();
-        }
-        net.bind(&dims).unwrap();
-        let p = params_for(&net, &mut r);
-        let contexts = batch_for(&dims, 5, &[2], &mut r);
-        let slots = vec![vec![0], vec![1], vec![0, 1], vec![], vec![1]];
+        let net = Mlp::new(hidden).forward_precision(precision);
+        let (net, p, contexts, slots) = grid_case(net, reinject, outputs, &mut r);
         // 45 latents within 0.02 of (0.4, −0.3).
         let latents: Vec<f64> = uniform(&mut r, 45 * 2, 0.02)
             .iter()

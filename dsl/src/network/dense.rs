@@ -131,7 +131,8 @@ pub(crate) struct Layer {
 }
 
 impl Layer {
-    fn params<'a, T>(&self, all: &'a [T]) -> &'a [T] {
+    /// This layer's slice of the network's flat parameters.
+    pub(crate) fn params<'a, T>(&self, all: &'a [T]) -> &'a [T] {
         &all[self.offset..self.offset + self.dense.n_params()]
     }
 }

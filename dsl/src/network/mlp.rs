@@ -374,7 +374,7 @@ impl Mlp {
         }
         for (l, (layer, terms)) in layers.iter().zip(&mut s.terms).enumerate() {
             let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
-            let p = &params[layer.offset..layer.offset + layer.dense.n_params()];
+            let p = layer.params(params);
             let (w, bias) = (layer.dense.weights(p), layer.dense.bias(p));
             // Columns of W that read latents: the first layer's latent block, or the re-injected
             // rows after the hidden ones.
@@ -452,14 +452,10 @@ impl Mlp {
             .then(|| {
                 let (first, second) = (&layers[0], &layers[1]);
                 TwoLayers {
-                    first: first
-                        .dense
-                        .weights(&params[first.offset..first.offset + first.dense.n_params()]),
+                    first: first.dense.weights(first.params(params)),
                     first_stride: first.dense.inputs,
                     first_latent_col: g + kf,
-                    second: second
-                        .dense
-                        .weights(&params[second.offset..second.offset + second.dense.n_params()]),
+                    second: second.dense.weights(second.params(params)),
                     second_stride: second.dense.inputs,
                     second_latent_col: (extra > 0).then(|| second.dense.inputs - extra),
                     widths: (first.dense.outputs, second.dense.outputs),
@@ -513,10 +509,7 @@ impl Mlp {
                             weights: w,
                             bias,
                             inputs,
-                            w2: out_layer.dense.weights(
-                                &params[out_layer.offset
-                                    ..out_layer.offset + out_layer.dense.n_params()],
-                            ),
+                            w2: out_layer.dense.weights(out_layer.params(params)),
                             w2_stride: out_layer.dense.inputs,
                             outputs: o,
                             out: &mut s.next[..o * padded],
@@ -565,9 +558,7 @@ impl Mlp {
             }
             for (l, (layer, terms)) in layers.iter().zip(&s.terms).enumerate().skip(first_layer) {
                 let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
-                let w = layer
-                    .dense
-                    .weights(&params[layer.offset..layer.offset + layer.dense.n_params()]);
+                let w = layer.dense.weights(layer.params(params));
                 if s.next.len() < m * n_z {
                     s.next.resize(m * n_z, T::ZERO);
                 }
@@ -691,8 +682,7 @@ impl Network for Mlp {
         let mut y = Vec::new();
         for (i, l) in layers.iter().enumerate() {
             y.clear();
-            l.dense
-                .forward_into(&params[l.offset..l.offset + l.dense.n_params()], &x, &mut y);
+            l.dense.forward_into(l.params(params), &x, &mut y);
             if i + 1 == layers.len() {
                 break;
             }
