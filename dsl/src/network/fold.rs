@@ -186,13 +186,12 @@ impl<T: Real> FoldedSecondLayer<T> {
         self.bias.clear();
         self.bias
             .extend((0..m1).map(|i| second_context[i * stride]));
-        let first_context = |j: usize| context[j * stride];
         fold_weights(
             (&self.columns, m1),
             weights,
             d,
             (&self.on, &self.mixed),
-            first_context,
+            (context, stride),
             (&mut self.weights, &mut self.bias),
         );
         let rows = self.inputs[d * self.stride..].chunks_exact_mut(self.stride);
@@ -248,14 +247,15 @@ fn row_ranges<T: Real>(values: &[T], n: usize, out: &mut Vec<(T, T)>) -> bool {
 }
 
 /// The folded weights (`d` latent columns, then the mixed rows' columns; `m₁` each) and the
-/// folded bias (holding the second layer's context term on entry).
+/// folded bias (holding the second layer's context term on entry); `context[j·stride]` is the
+/// first layer's context term of row `j`.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 fn fold_weights<T: Real>(
     (columns, m1): (&[T], usize),
     block: &BlockWeights<T>,
     d: usize,
     (on, mixed): (&[usize], &[usize]),
-    first_context: impl Fn(usize) -> T,
+    (context, stride): (&[T], usize),
     (weights, bias): (&mut [T], &mut [T]),
 ) {
     let column = |j: usize| &columns[j * m1..(j + 1) * m1];
@@ -273,7 +273,7 @@ fn fold_weights<T: Real>(
         folded.copy_from_slice(column(j));
     }
     for &j in on {
-        let c = first_context(j);
+        let c = context[j * stride];
         bias.iter_mut()
             .zip(column(j))
             .for_each(|(b, &w)| *b += w * c);
