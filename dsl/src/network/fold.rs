@@ -84,12 +84,12 @@ impl<T: Real> FoldedSecondLayer<T> {
         let (m0, m1) = layers.widths;
         self.columns.clear();
         self.columns.resize(m0 * m1, T::ZERO);
-        for i in 0..m1 {
-            let row = &layers.second[i * layers.second_stride..][..m0];
-            for (j, &w) in row.iter().enumerate() {
-                self.columns[j * m1 + i] = w;
-            }
-        }
+        transpose_rows(
+            layers.second,
+            layers.second_stride,
+            (m1, m0),
+            &mut self.columns,
+        );
         self.blocks.clear();
         self.inputs.clear();
         self.inputs.resize((d + m0) * stride, T::ZERO);
@@ -212,6 +212,29 @@ impl<T: Real> FoldedSecondLayer<T> {
     }
 }
 
+/// `columns[j·rows + i] = matrix[i·stride + j]` for `i < rows`, `j < cols`, sixteen rows at a
+/// time so that each store is a run of sixteen.
+#[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn transpose_rows<T: Real>(
+    matrix: &[T],
+    stride: usize,
+    (rows, cols): (usize, usize),
+    columns: &mut [T],
+) {
+    const BLOCK: usize = 16;
+    let mut i0 = 0;
+    while i0 < rows {
+        let block = BLOCK.min(rows - i0);
+        for j in 0..cols {
+            let column = &mut columns[j * rows + i0..j * rows + i0 + block];
+            for (r, c) in column.iter_mut().enumerate() {
+                *c = matrix[(i0 + r) * stride + j];
+            }
+        }
+        i0 += block;
+    }
+}
+
 /// Each row's least and greatest value (`rows × n` row-major) into `out`; `false` if a row holds
 /// a NaN.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
@@ -261,22 +284,44 @@ fn fold_weights<T: Real>(
     let column = |j: usize| &columns[j * m1..(j + 1) * m1];
     for (c, folded) in weights[..d * m1].chunks_exact_mut(m1).enumerate() {
         folded.copy_from_slice(&block.second[c * m1..(c + 1) * m1]);
-        for &j in on {
-            let v = block.first[j * d + c];
-            folded
-                .iter_mut()
-                .zip(column(j))
-                .for_each(|(f, &w)| *f += w * v);
-        }
+        add_columns(columns, m1, on, |j| block.first[j * d + c], folded);
     }
     for (folded, &j) in weights[d * m1..].chunks_exact_mut(m1).zip(mixed) {
         folded.copy_from_slice(column(j));
     }
-    for &j in on {
-        let c = context[j * stride];
-        bias.iter_mut()
-            .zip(column(j))
-            .for_each(|(b, &w)| *b += w * c);
+    add_columns(columns, m1, on, |j| context[j * stride], &mut bias[..m1]);
+}
+
+/// `target += Σ_{j ∈ rows} scale(j) · column j` (columns `m₁` long), a block of the target
+/// at a time held in registers across the columns.
+#[inline(always)]
+fn add_columns<T: Real>(
+    columns: &[T],
+    m1: usize,
+    rows: &[usize],
+    scale: impl Fn(usize) -> T,
+    target: &mut [T],
+) {
+    const BLOCK: usize = 64;
+    for (b, target) in target.chunks_mut(BLOCK).enumerate() {
+        let start = b * BLOCK;
+        if let Ok(target) = <&mut [T; BLOCK]>::try_from(&mut *target) {
+            let mut sum = *target;
+            for &j in rows {
+                let (v, column) = (scale(j), &columns[j * m1 + start..j * m1 + start + BLOCK]);
+                for (s, &w) in sum.iter_mut().zip(column) {
+                    *s += w * v;
+                }
+            }
+            *target = sum;
+        } else {
+            for &j in rows {
+                let (v, column) = (scale(j), &columns[j * m1 + start..]);
+                for (s, &w) in target.iter_mut().zip(column) {
+                    *s += w * v;
+                }
+            }
+        }
     }
 }
 
@@ -603,5 +648,35 @@ mod tests {
     #[test]
     fn folded_equals_dense_f32() {
         folded_equals_dense::<f32>(1e-5);
+    }
+
+    /// The blocked helpers on widths that leave a partial block (20 = 16 + 4 rows to
+    /// transpose, 70 = 64 + 6 to accumulate) against their plain loops, exactly: each sum
+    /// adds the same terms in the same order.
+    #[test]
+    fn blocked_helpers_equal_their_plain_loops() {
+        let mut r = StdRng::seed_from_u64(11);
+        let (rows, cols, stride) = (20, 5, 7);
+        let matrix: Vec<f64> = (0..rows * stride).map(|_| r.random()).collect();
+        let mut columns = vec![0.0; rows * cols];
+        transpose_rows(&matrix, stride, (rows, cols), &mut columns);
+        for i in 0..rows {
+            for j in 0..cols {
+                assert_eq!(columns[j * rows + i], matrix[i * stride + j]);
+            }
+        }
+        let m1 = 70;
+        let columns: Vec<f64> = (0..4 * m1).map(|_| r.random_range(-1.0..1.0)).collect();
+        let scale = |j: usize| 0.5 + j as f64;
+        let start: Vec<f64> = (0..m1).map(|i| i as f64).collect();
+        let mut blocked = start.clone();
+        add_columns(&columns, m1, &[3, 0, 2], scale, &mut blocked);
+        for (i, (&got, &s)) in blocked.iter().zip(&start).enumerate() {
+            let mut want = s;
+            for j in [3, 0, 2] {
+                want += columns[j * m1 + i] * scale(j);
+            }
+            assert_eq!(got, want, "row {i}");
+        }
     }
 }
