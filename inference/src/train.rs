@@ -628,58 +628,72 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
 
     /// Negative mean log predictive density of the validation data (mixture over members ×
     /// `validation_samples` draws of each q, with a fixed seed so the metric is a deterministic
-    /// function of the state).
+    /// function of the state). The data run [`VALIDATION_CHUNK`] points at a time, drawing in
+    /// the same order, so memory stays bounded however large the validation set.
     pub fn validation_nlpd(&self, state: &TrainState) -> Option<f64> {
+        self.validation_nlpd_in_chunks(state, VALIDATION_CHUNK)
+    }
+
+    fn validation_nlpd_in_chunks(&self, state: &TrainState, chunk: usize) -> Option<f64> {
         let val = self.validation.as_ref()?;
         let d = self.model.latent_dim();
         let s_count = self.config.validation_samples.max(1);
         let net = self.model.net();
         let n_out = net.io().outputs;
+        let outcome = self.model.outcome();
         let mut rng = EngineRng::stream(self.config.seed, u64::MAX);
-        let mut batch = Batch::for_dims(&net.io());
-        let mut z = Vec::new();
-        for t in 0..val.len() {
-            for _ in 0..s_count {
-                z.clear();
-                for &k in val.objects_of(t) {
-                    for j in 0..d {
-                        let i = k * d + j;
-                        let e: f64 = StandardNormal.sample(&mut rng);
-                        z.push(state.q_mean[i] + state.q_log_std[i].exp() * e);
-                    }
-                }
-                batch.push_objects(
-                    val.globals_of(t),
-                    val.features_of(t),
-                    &z,
-                    val.objects_of(t).len(),
-                );
-            }
-        }
         let m = state.members.len();
-        let mut lps = vec![Vec::with_capacity(m * s_count); val.len()];
-        let mut out = Vec::new();
-        for params in &state.members {
-            net.forward_batch(params, &batch, &mut out);
-            for (r, o) in out.chunks_exact(n_out).enumerate() {
-                let t = r / s_count;
-                lps[t].push(
-                    self.model
-                        .outcome()
-                        .log_likelihood::<f64>(o, val.outcomes[t]),
-                );
-            }
-        }
         let log_k = ((m * s_count) as f64).ln();
-        let jac = if self.model.outcome().is_continuous() {
+        let jac = if outcome.is_continuous() {
             self.model.normalisation().log_outcome_scale()
         } else {
             0.0
         };
-        let total: f64 = lps.iter().map(|v| log_sum_exp(v) - log_k - jac).sum();
+        let mut batch = Batch::for_dims(&net.io());
+        let (mut z, mut out, mut lps) = (Vec::new(), Vec::new(), Vec::new());
+        let mut total = 0.0;
+        for start in (0..val.len()).step_by(chunk) {
+            let points = start..(start + chunk).min(val.len());
+            batch.clear();
+            for t in points.clone() {
+                for _ in 0..s_count {
+                    z.clear();
+                    for &k in val.objects_of(t) {
+                        for j in 0..d {
+                            let i = k * d + j;
+                            let e: f64 = StandardNormal.sample(&mut rng);
+                            z.push(state.q_mean[i] + state.q_log_std[i].exp() * e);
+                        }
+                    }
+                    batch.push_objects(
+                        val.globals_of(t),
+                        val.features_of(t),
+                        &z,
+                        val.objects_of(t).len(),
+                    );
+                }
+            }
+            // Per point, its m × s_count log densities, member by member.
+            lps.clear();
+            lps.resize(points.len() * m * s_count, 0.0);
+            for (member, params) in state.members.iter().enumerate() {
+                net.forward_batch(params, &batch, &mut out);
+                for (r, o) in out.chunks_exact(n_out).enumerate() {
+                    let (p, sample) = (r / s_count, r % s_count);
+                    let y = val.outcomes[points.start + p];
+                    lps[(p * m + member) * s_count + sample] = outcome.log_likelihood::<f64>(o, y);
+                }
+            }
+            for v in lps.chunks_exact(m * s_count) {
+                total += log_sum_exp(v) - log_k - jac;
+            }
+        }
         Some(-total / val.len() as f64)
     }
 }
+
+/// Validation points per pass of [`TrainEngine::validation_nlpd`].
+const VALIDATION_CHUNK: usize = 1024;
 
 impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
     type State = TrainState;
@@ -836,4 +850,51 @@ pub fn train<N: Network, L: Likelihood>(
         .run(engine.init_state())
         .map_err(|e| TrainError::Run(e.to_string()))?;
     Ok(engine.finish(&report.state))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ofm_dsl::prelude::*;
+
+    /// The validation metric does not depend on how many points a pass takes: the draws run in
+    /// the same order and each point's mixture sees the same densities. Per-row network outputs
+    /// do not depend on the batch around them beyond rounding, hence the 1e-12 relative.
+    #[test]
+    fn validation_nlpd_does_not_depend_on_the_chunk_size() {
+        let model = Model::builder()
+            .objects(Latents::per_object(2))
+            .observed(Features::new(&["a"]))
+            .dynamics(Ensemble::of(3, Mlp::new([8]).reinject_latents()))
+            .outcome(Gaussian::heteroscedastic().min_scale(0.1))
+            .seed(5)
+            .build()
+            .unwrap();
+        let data: Vec<Transition> = (0..40)
+            .map(|i| Transition {
+                objects: vec![i % 4],
+                object_features: vec![],
+                globals: vec![(i as f64 * 0.37).sin()],
+                outcome: (i as f64 * 0.11).cos(),
+            })
+            .collect();
+        let engine = TrainEngine::new(&model, &data[..20], 4, TrainConfig::default())
+            .unwrap()
+            .with_validation(&data[20..])
+            .unwrap();
+        let mut state = engine.init_state();
+        for _ in 0..5 {
+            engine.step(&mut state).unwrap();
+        }
+        let whole = engine.validation_nlpd_in_chunks(&state, 20).unwrap();
+        assert!(whole.is_finite());
+        for chunk in [1, 3, 7, VALIDATION_CHUNK] {
+            let got = engine.validation_nlpd_in_chunks(&state, chunk).unwrap();
+            assert!(
+                (got - whole).abs() <= 1e-12 * whole.abs().max(1.0),
+                "chunk {chunk}: {got} vs {whole}"
+            );
+        }
+        assert_eq!(engine.validation_nlpd(&state), Some(whole));
+    }
 }
