@@ -212,8 +212,9 @@ impl<T: Real> FoldedSecondLayer<T> {
     }
 }
 
-/// `columns[j·rows + i] = matrix[i·stride + j]` for `i < rows`, `j < cols`, sixteen rows at a
-/// time so that each store is a run of sixteen.
+/// `columns[j·rows + i] = matrix[i·stride + j]` for `i < rows`, `j < cols`, through a tile of
+/// sixteen rows by sixteen columns: contiguous loads of each row's run, contiguous stores of
+/// each column's.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 fn transpose_rows<T: Real>(
     matrix: &[T],
@@ -221,17 +222,29 @@ fn transpose_rows<T: Real>(
     (rows, cols): (usize, usize),
     columns: &mut [T],
 ) {
-    const BLOCK: usize = 16;
-    let mut i0 = 0;
-    while i0 < rows {
-        let block = BLOCK.min(rows - i0);
-        for j in 0..cols {
-            let column = &mut columns[j * rows + i0..j * rows + i0 + block];
-            for (r, c) in column.iter_mut().enumerate() {
-                *c = matrix[(i0 + r) * stride + j];
+    const TILE: usize = 16;
+    let mut tile = [[T::ZERO; TILE]; TILE];
+    for i0 in (0..rows).step_by(TILE) {
+        let height = TILE.min(rows - i0);
+        for j0 in (0..cols).step_by(TILE) {
+            let width = TILE.min(cols - j0);
+            for (r, tile_row) in tile.iter_mut().enumerate().take(height) {
+                let start = (i0 + r) * stride + j0;
+                // Element by element: a run this short is not worth a call to `memcpy`.
+                for (t, &v) in tile_row[..width]
+                    .iter_mut()
+                    .zip(&matrix[start..start + width])
+                {
+                    *t = v;
+                }
+            }
+            for c in 0..width {
+                let start = (j0 + c) * rows + i0;
+                for (r, out) in columns[start..start + height].iter_mut().enumerate() {
+                    *out = tile[r][c];
+                }
             }
         }
-        i0 += block;
     }
 }
 

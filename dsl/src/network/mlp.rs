@@ -372,6 +372,17 @@ impl Mlp {
         if s.terms.len() < layers.len() {
             s.terms.resize_with(layers.len(), GridTerms::default);
         }
+        let blocks = GridBlocks {
+            used: &used,
+            sums: &sums,
+            zero_block,
+            adds_zero_block,
+        };
+        // Where the first layer is a ReLU, the second layer's product can skip the first
+        // layer's rows that keep their sign over the chunk (see `fold`); the folded product
+        // carries the second layer's latent term itself, so that layer's latent terms are only
+        // computed once a context needs the dense product.
+        let folds = layers.len() >= 2 && layers[0].act == super::Activation::Relu && d > 0;
         for (l, (layer, terms)) in layers.iter().zip(&mut s.terms).enumerate() {
             let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
             let p = layer.params(params);
@@ -409,58 +420,24 @@ impl Mlp {
             for (row, &b) in terms.context.chunks_exact_mut(n_t).zip(bias) {
                 row.iter_mut().for_each(|v| *v += b);
             }
-            // Blocks left zero (every one, for a layer that reads no latents) add nothing. The
-            // used slots' blocks are overwritten by their products below and the other slots'
-            // are never read, so only the summed blocks and the zero block (if some context
-            // adds it) are cleared.
-            let block = m * n_z;
-            terms.latent.resize((zero_block + 1) * block, T::ZERO);
-            if !reads_latents {
-                terms.latent.fill(T::ZERO);
-            } else if adds_zero_block {
-                terms.latent[k * block..].fill(T::ZERO);
-            } else {
-                terms.latent[k * block..zero_block * block].fill(T::ZERO);
-            }
-            if reads_latents {
-                for slot in (0..k).filter(|&slot| used[slot]) {
-                    kernel::gemm(
-                        m,
-                        n_z,
-                        d,
-                        &w[latent_col + slot * d..],
-                        inputs,
-                        &s.latents,
-                        &mut terms.latent[slot * block..(slot + 1) * block],
-                        false,
-                    );
-                }
-                let (single, summed) = terms.latent.split_at_mut(k * block);
-                for (sum, slots) in summed.chunks_exact_mut(block).zip(&sums) {
-                    for &slot in slots.iter() {
-                        let term = &single[slot * block..(slot + 1) * block];
-                        for (a, &b) in sum.iter_mut().zip(term) {
-                            *a += b;
-                        }
-                    }
-                }
+            if !(folds && l == 1) {
+                let latent_weights = reads_latents.then(|| (&w[latent_col..], inputs));
+                blocks.latent_terms(m, latent_weights, (&s.latents, d, n_z), &mut terms.latent);
             }
         }
-        // Where the first layer is a ReLU, the second layer's product can skip the first
-        // layer's rows that keep their sign over the chunk (see `fold`).
-        let two_layers = (layers.len() >= 2 && layers[0].act == super::Activation::Relu && d > 0)
-            .then(|| {
-                let (first, second) = (&layers[0], &layers[1]);
-                TwoLayers {
-                    first: first.dense.weights(first.params(params)),
-                    first_stride: first.dense.inputs,
-                    first_latent_col: g + kf,
-                    second: second.dense.weights(second.params(params)),
-                    second_stride: second.dense.inputs,
-                    second_latent_col: (extra > 0).then(|| second.dense.inputs - extra),
-                    widths: (first.dense.outputs, second.dense.outputs),
-                }
-            });
+        let mut second_terms_ready = !folds;
+        let two_layers = folds.then(|| {
+            let (first, second) = (&layers[0], &layers[1]);
+            TwoLayers {
+                first: first.dense.weights(first.params(params)),
+                first_stride: first.dense.inputs,
+                first_latent_col: g + kf,
+                second: second.dense.weights(second.params(params)),
+                second_stride: second.dense.inputs,
+                second_latent_col: (extra > 0).then(|| second.dense.inputs - extra),
+                widths: (first.dense.outputs, second.dense.outputs),
+            }
+        });
         // A ReLU second layer followed by a narrow output layer runs fused with it.
         let fused = two_layers.is_some()
             && layers.len() == 3
@@ -556,6 +533,16 @@ impl Mlp {
                     }
                 }
             }
+            if first_layer < 2 && !second_terms_ready {
+                // This context runs the dense product, which adds the second layer's terms.
+                let layer = &layers[1];
+                let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
+                let w = layer.dense.weights(layer.params(params));
+                let latent_weights = (extra > 0).then(|| (&w[inputs - extra..], inputs));
+                let terms = &mut s.terms[1].latent;
+                blocks.latent_terms(m, latent_weights, (&s.latents, d, n_z), terms);
+                second_terms_ready = true;
+            }
             for (l, (layer, terms)) in layers.iter().zip(&s.terms).enumerate().skip(first_layer) {
                 let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
                 let w = layer.dense.weights(layer.params(params));
@@ -593,6 +580,69 @@ impl Mlp {
                 n_z,
                 &mut out[rows.start * o..rows.end * o],
             );
+        }
+    }
+}
+
+/// Which block of a layer's latent terms each slot and slot sum occupies in a grid pass (see
+/// [`GridTerms::latent`]).
+struct GridBlocks<'a> {
+    /// The slots some context varies: blocks `0..k`, one per slot.
+    used: &'a [bool],
+    /// The slot lists of contexts that vary several: the blocks after the slots'.
+    sums: &'a [&'a [usize]],
+    /// The all-zero block, last; `adds_zero_block` if some context varies no slot.
+    zero_block: usize,
+    adds_zero_block: bool,
+}
+
+impl GridBlocks<'_> {
+    /// A layer's latent terms (`m` rows) into `latent`: per block, `V_slot · z` over the
+    /// feature-major latents (`d × n_z`) for the varying slots and their sums. `weights` are the
+    /// layer's weights from its first latent column, with their row stride; `None` for a
+    /// layer that reads no latents (every block zero).
+    fn latent_terms<T: Real>(
+        &self,
+        m: usize,
+        weights: Option<(&[T], usize)>,
+        (latents, d, n_z): (&[T], usize, usize),
+        latent: &mut Aligned<T>,
+    ) {
+        let k = self.used.len();
+        let block = m * n_z;
+        latent.resize((self.zero_block + 1) * block, T::ZERO);
+        let Some((w, stride)) = weights else {
+            latent.fill(T::ZERO);
+            return;
+        };
+        // Blocks left zero add nothing. The used slots' blocks are overwritten by their
+        // products below and the other slots' are never read, so only the summed blocks and
+        // the zero block (if some context adds it) are cleared.
+        if self.adds_zero_block {
+            latent[k * block..].fill(T::ZERO);
+        } else {
+            latent[k * block..self.zero_block * block].fill(T::ZERO);
+        }
+        for slot in (0..k).filter(|&slot| self.used[slot]) {
+            kernel::gemm(
+                m,
+                n_z,
+                d,
+                &w[slot * d..],
+                stride,
+                latents,
+                &mut latent[slot * block..(slot + 1) * block],
+                false,
+            );
+        }
+        let (single, summed) = latent.split_at_mut(k * block);
+        for (sum, slots) in summed.chunks_exact_mut(block).zip(self.sums) {
+            for &slot in slots.iter() {
+                let term = &single[slot * block..(slot + 1) * block];
+                for (a, &b) in sum.iter_mut().zip(term) {
+                    *a += b;
+                }
+            }
         }
     }
 }
