@@ -628,8 +628,8 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
 
     /// Negative mean log predictive density of the validation data (mixture over members ×
     /// `validation_samples` draws of each q, with a fixed seed so the metric is a deterministic
-    /// function of the state). The data run [`VALIDATION_CHUNK`] points at a time, drawing in
-    /// the same order, so memory stays bounded however large the validation set.
+    /// function of the state). The data run 1024 points at a time, drawing in the same order,
+    /// so memory stays bounded however large the validation set.
     pub fn validation_nlpd(&self, state: &TrainState) -> Option<f64> {
         self.validation_nlpd_in_chunks(state, VALIDATION_CHUNK)
     }

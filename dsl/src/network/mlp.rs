@@ -503,10 +503,7 @@ impl Mlp {
                             let c = terms.context[r * n_t + t];
                             let product = &s.next[r * padded..r * padded + n_z];
                             let row = &mut s.hidden[r * n_z..(r + 1) * n_z];
-                            for ((y, &x), &l) in row.iter_mut().zip(product).zip(&latent[r * n_z..])
-                            {
-                                *y = x + (c + l);
-                            }
+                            add_terms(row, product, c, &latent[r * n_z..(r + 1) * n_z]);
                         }
                         kernel::activate(out_layer.act, &mut s.hidden[..o * n_z]);
                         first_layer = 3;
@@ -644,6 +641,15 @@ impl GridBlocks<'_> {
                 }
             }
         }
+    }
+}
+
+/// `row[p] = product[p] + (context + latent[p])`: a fused product plus its layer's context and
+/// latent terms, summed as the grid epilogue sums them.
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn add_terms<T: Real>(row: &mut [T], product: &[T], context: T, latent: &[T]) {
+    for ((y, &x), &l) in row.iter_mut().zip(product).zip(latent) {
+        *y = x + (context + l);
     }
 }
 
