@@ -663,13 +663,13 @@ mod tests {
         folded_equals_dense::<f32>(1e-5);
     }
 
-    /// The blocked helpers on widths that leave a partial block (20 = 16 + 4 rows to
-    /// transpose, 70 = 64 + 6 to accumulate) against their plain loops, exactly: each sum
+    /// The blocked helpers on widths that leave partial blocks (20 × 19 = (16 + 4) × (16 + 3)
+    /// to transpose, 70 = 64 + 6 to accumulate) against their plain loops, exactly: each sum
     /// adds the same terms in the same order.
     #[test]
     fn blocked_helpers_equal_their_plain_loops() {
         let mut r = StdRng::seed_from_u64(11);
-        let (rows, cols, stride) = (20, 5, 7);
+        let (rows, cols, stride) = (20, 19, 23);
         let matrix: Vec<f64> = (0..rows * stride).map(|_| r.random()).collect();
         let mut columns = vec![0.0; rows * cols];
         transpose_rows(&matrix, stride, (rows, cols), &mut columns);
