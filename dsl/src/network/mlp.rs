@@ -383,14 +383,20 @@ impl Mlp {
         // carries the second layer's latent term itself, so that layer's latent terms are only
         // computed once a context needs the dense product.
         let folds = layers.len() >= 2 && layers[0].act == super::Activation::Relu && d > 0;
+        // Layer `l`'s weights from its first column that reads latents (the first layer's
+        // latent block, or the re-injected rows after the hidden ones) with their row stride;
+        // `None` for a layer that reads no latents.
+        let latent_weights = |l: usize| {
+            let dense = &layers[l].dense;
+            let reads_latents = d > 0 && if l == 0 { kl > 0 } else { extra > 0 };
+            let col = if l == 0 { g + kf } else { dense.inputs - extra };
+            let w = dense.weights(layers[l].params(params));
+            reads_latents.then(|| (&w[col..], dense.inputs))
+        };
         for (l, (layer, terms)) in layers.iter().zip(&mut s.terms).enumerate() {
             let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
             let p = layer.params(params);
             let (w, bias) = (layer.dense.weights(p), layer.dense.bias(p));
-            // Columns of W that read latents: the first layer's latent block, or the re-injected
-            // rows after the hidden ones.
-            let latent_col = if l == 0 { g + kf } else { inputs - extra };
-            let reads_latents = d > 0 && if l == 0 { kl > 0 } else { extra > 0 };
             terms.context.clear();
             terms.context.resize(m * n_t, T::ZERO);
             if l == 0 {
@@ -404,14 +410,14 @@ impl Mlp {
                     &mut terms.context,
                     false,
                 );
-            } else if reads_latents {
+            } else if let Some((latent_w, stride)) = latent_weights(l) {
                 let fixed = &s.contexts[(g + kf) * n_t..];
                 kernel::gemm(
                     m,
                     n_t,
                     kl,
-                    &w[latent_col..],
-                    inputs,
+                    latent_w,
+                    stride,
                     fixed,
                     &mut terms.context,
                     false,
@@ -421,8 +427,8 @@ impl Mlp {
                 row.iter_mut().for_each(|v| *v += b);
             }
             if !(folds && l == 1) {
-                let latent_weights = reads_latents.then(|| (&w[latent_col..], inputs));
-                blocks.latent_terms(m, latent_weights, (&s.latents, d, n_z), &mut terms.latent);
+                let latents = (&s.latents[..], d, n_z);
+                blocks.latent_terms(m, latent_weights(l), latents, &mut terms.latent);
             }
         }
         let mut second_terms_ready = !folds;
@@ -530,14 +536,10 @@ impl Mlp {
                     }
                 }
             }
-            if first_layer < 2 && !second_terms_ready {
+            if first_layer == 0 && !second_terms_ready {
                 // This context runs the dense product, which adds the second layer's terms.
-                let layer = &layers[1];
-                let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
-                let w = layer.dense.weights(layer.params(params));
-                let latent_weights = (extra > 0).then(|| (&w[inputs - extra..], inputs));
-                let terms = &mut s.terms[1].latent;
-                blocks.latent_terms(m, latent_weights, (&s.latents, d, n_z), terms);
+                let (m, latents) = (layers[1].dense.outputs, (&s.latents[..], d, n_z));
+                blocks.latent_terms(m, latent_weights(1), latents, &mut s.terms[1].latent);
                 second_terms_ready = true;
             }
             for (l, (layer, terms)) in layers.iter().zip(&s.terms).enumerate().skip(first_layer) {
