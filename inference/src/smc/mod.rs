@@ -926,10 +926,11 @@ pub fn step<M: FeynmanKac>(
 mod tests {
     use super::*;
 
-    /// The locality order is a permutation whose runs of `BATCH` are all full but the last and
-    /// compact: on 1000 uniform points of the unit square each run's bounding box is a small
-    /// part of the square (a k-d cell of 64 points has about 1/16 of the area, so well under
-    /// 1/4; index order would give every run nearly the whole square).
+    /// The locality order is a permutation whose runs of `BATCH` are whole k-d cells, and
+    /// compact: on 1000 uniform points of the unit square the runs' bounding boxes do not
+    /// overlap (a run straddling two cells would overlap its neighbours'), and each is a small
+    /// part of the square (a cell of 64 points has about 1/16 of the area, so well under 1/4;
+    /// index order would give every run nearly the whole square).
     #[test]
     fn locality_order_is_a_permutation_into_compact_full_runs() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -941,22 +942,29 @@ mod tests {
         let mut sorted = order.clone();
         sorted.sort_unstable();
         assert_eq!(sorted, (0..n).collect::<Vec<_>>());
+        let range = |run: &[usize], axis: usize| {
+            let values = run.iter().map(|&p| points[2 * p + axis]);
+            let lo = values.clone().fold(f64::INFINITY, f64::min);
+            (lo, values.fold(f64::NEG_INFINITY, f64::max))
+        };
         let area = |run: &[usize]| {
-            let extent = |axis: usize| {
-                let values = run.iter().map(|&p| points[2 * p + axis]);
-                values.clone().fold(f64::NEG_INFINITY, f64::max)
-                    - values.fold(f64::INFINITY, f64::min)
-            };
-            extent(0) * extent(1)
+            let ((x0, x1), (y0, y1)) = (range(run, 0), range(run, 1));
+            (x1 - x0) * (y1 - y0)
         };
         let runs: Vec<&[usize]> = order.chunks(BATCH).collect();
-        assert_eq!(runs.len(), n.div_ceil(BATCH));
-        for run in &runs {
+        for (i, run) in runs.iter().enumerate() {
             assert!(
                 area(run) < 0.25,
-                "a run spans {:.3} of the square",
+                "run {i} spans {:.3} of the square",
                 area(run)
             );
+            for (j, other) in runs.iter().enumerate().skip(i + 1) {
+                let apart = (0..2).any(|axis| {
+                    let (a, b) = (range(run, axis), range(other, axis));
+                    a.1 < b.0 || b.1 < a.0
+                });
+                assert!(apart, "runs {i} and {j} overlap");
+            }
         }
         assert!(area(&(0..BATCH).collect::<Vec<_>>()) > 0.8);
         // The same particles give the same order; no particles, none.
