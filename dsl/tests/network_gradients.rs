@@ -848,7 +848,8 @@ fn latent_grid_pass_equals_the_full_batch() {
 /// over the chunk and the grid pass folds them away (the blocked product of the folded second
 /// layer, or that product fused with a narrow output layer); the outputs stay those of the full
 /// batch, for one, two and three hidden layers, narrow and wide outputs, one or several varying
-/// slots, both precisions and a chunk that is not a whole number of vectors.
+/// slots, both precisions and a chunk that is not a whole number of vectors; then again on
+/// another chunk with the buffers of the first.
 #[test]
 fn latent_grid_pass_on_nearby_latents_equals_the_full_batch() {
     let mut r = rng(41);
@@ -879,6 +880,20 @@ fn latent_grid_pass_on_nearby_latents_equals_the_full_batch() {
             latents: &latents,
         };
         assert_grid_pass_is_the_batch(&net, &p, &grid, precision, &format!("case {case}"));
+        // Then 21 latents elsewhere, on the buffers the pass above filled: its chunk's sign
+        // ranges, folded weights and padding must not carry over.
+        let latents: Vec<f64> = uniform(&mut r, 21 * 2, 0.02)
+            .iter()
+            .enumerate()
+            .map(|(i, u)| [-0.5, 0.6][i % 2] + u)
+            .collect();
+        let grid = ofm_dsl::network::LatentGrid {
+            contexts: &contexts,
+            slots: &slots,
+            latents: &latents,
+        };
+        let what = format!("case {case}, second cloud");
+        assert_grid_pass_is_the_batch(&net, &p, &grid, precision, &what);
     }
 }
 

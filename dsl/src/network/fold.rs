@@ -39,9 +39,21 @@ pub(crate) struct TwoLayers<'a, T> {
     pub widths: (usize, usize),
 }
 
-/// One block of varying slots: the latent weights of both layers, summed over the slots.
+/// Whether a block of the grid pass has been registered in this pass.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+enum BlockState {
+    #[default]
+    Unregistered,
+    /// A latent term is NaN: the dense product then keeps ReLU's treatment of it.
+    Dense,
+    Ready,
+}
+
+/// One block of varying slots: the latent weights of both layers, summed over the slots. The
+/// buffers outlive a pass, so that registering a block allocates nothing.
 #[derive(Debug, Default)]
 struct BlockWeights<T> {
+    state: BlockState,
     /// `V₀`, row-major `m₀ × d`.
     first: Vec<T>,
     /// `V₁` by columns, `d × m₁` (zero where the second layer reads no latents).
@@ -55,9 +67,8 @@ struct BlockWeights<T> {
 pub(crate) struct FoldedSecondLayer<T> {
     /// The second layer's weights on the first layer by columns, `m₀ × m₁`.
     columns: Vec<T>,
-    /// Per block of the grid pass: `None` while unregistered, `Some(None)` where a latent term
-    /// is NaN (the dense product then keeps ReLU's treatment of it), else its weights.
-    blocks: Vec<Option<Option<BlockWeights<T>>>>,
+    /// Per block of the grid pass, its weights once registered.
+    blocks: Vec<BlockWeights<T>>,
     /// The folded weights by columns, `k × m₁`: `d` latent columns, then the mixed rows'.
     weights: Aligned<T>,
     /// The folded bias, `m₁`.
@@ -82,7 +93,7 @@ impl<T: Real> FoldedSecondLayer<T> {
         (d, n_z, stride): (usize, usize, usize),
     ) {
         let (m0, m1) = layers.widths;
-        self.columns.clear();
+        // Every element is written by the transpose.
         self.columns.resize(m0 * m1, T::ZERO);
         transpose_rows(
             layers.second,
@@ -90,9 +101,15 @@ impl<T: Real> FoldedSecondLayer<T> {
             (m1, m0),
             &mut self.columns,
         );
-        self.blocks.clear();
-        self.inputs.clear();
-        self.inputs.resize((d + m0) * stride, T::ZERO);
+        self.blocks
+            .iter_mut()
+            .for_each(|b| b.state = BlockState::Unregistered);
+        // The latent rows are written here and the mixed rows' first `n_z` columns by `plan`;
+        // only the padding past them must read zero.
+        self.inputs.resize_for_overwrite((d + m0) * stride);
+        for row in self.inputs.chunks_exact_mut(stride) {
+            row[n_z..].fill(T::ZERO);
+        }
         for (row, latent) in self
             .inputs
             .chunks_exact_mut(stride)
@@ -113,38 +130,37 @@ impl<T: Real> FoldedSecondLayer<T> {
         latent_terms: &[T],
     ) {
         if self.blocks.len() <= block {
-            self.blocks.resize_with(block + 1, || None);
-        }
-        if self.blocks[block].is_some() {
-            return;
+            self.blocks.resize_with(block + 1, BlockWeights::default);
         }
         let ((m0, m1), d, n_z) = (layers.widths, self.d, self.n_z);
-        let mut range = Vec::with_capacity(m0);
-        if !row_ranges(&latent_terms[..m0 * n_z], n_z, &mut range) {
-            self.blocks[block] = Some(None);
+        let weights = &mut self.blocks[block];
+        if weights.state != BlockState::Unregistered {
             return;
         }
-        let mut first = vec![T::ZERO; m0 * d];
-        let mut second = vec![T::ZERO; d * m1];
+        weights.range.clear();
+        if !row_ranges(&latent_terms[..m0 * n_z], n_z, &mut weights.range) {
+            weights.state = BlockState::Dense;
+            return;
+        }
+        weights.first.clear();
+        weights.first.resize(m0 * d, T::ZERO);
+        weights.second.clear();
+        weights.second.resize(d * m1, T::ZERO);
         for &slot in slots {
-            for (j, v) in first.chunks_exact_mut(d).enumerate() {
+            for (j, v) in weights.first.chunks_exact_mut(d).enumerate() {
                 let w =
                     &layers.first[j * layers.first_stride + layers.first_latent_col + slot * d..];
                 v.iter_mut().zip(w).for_each(|(v, &w)| *v += w);
             }
             if let Some(col) = layers.second_latent_col {
-                for (c, v) in second.chunks_exact_mut(m1).enumerate() {
+                for (c, v) in weights.second.chunks_exact_mut(m1).enumerate() {
                     for (i, v) in v.iter_mut().enumerate() {
                         *v += layers.second[i * layers.second_stride + col + slot * d + c];
                     }
                 }
             }
         }
-        self.blocks[block] = Some(Some(BlockWeights {
-            first,
-            second,
-            range,
-        }));
+        weights.state = BlockState::Ready;
     }
 
     /// Classifies the first layer's rows at one context and, when folding shrinks the
@@ -160,7 +176,10 @@ impl<T: Real> FoldedSecondLayer<T> {
         latent_terms: &[T],
     ) -> Option<usize> {
         let ((m0, m1), d, n_z) = (layers.widths, self.d, self.n_z);
-        let weights = self.blocks.get(block)?.as_ref()?.as_ref()?;
+        let weights = self
+            .blocks
+            .get(block)
+            .filter(|b| b.state == BlockState::Ready)?;
         // Branch-free: which class a row falls in is as good as random.
         self.mixed.resize(m0, 0);
         self.on.resize(m0, 0);
@@ -230,18 +249,24 @@ fn transpose_rows<T: Real>(
             let width = TILE.min(cols - j0);
             for (r, tile_row) in tile.iter_mut().enumerate().take(height) {
                 let start = (i0 + r) * stride + j0;
-                // Element by element: a run this short is not worth a call to `memcpy`.
-                for (t, &v) in tile_row[..width]
-                    .iter_mut()
-                    .zip(&matrix[start..start + width])
-                {
-                    *t = v;
+                let run = &matrix[start..start + width];
+                // A whole run as one fixed-size copy: a run this short is not worth a call to
+                // `memcpy`, which the element loop below would become.
+                if let Ok(run) = <&[T; TILE]>::try_from(run) {
+                    *tile_row = *run;
+                } else {
+                    tile_row.iter_mut().zip(run).for_each(|(t, &v)| *t = v);
                 }
             }
             for c in 0..width {
                 let start = (j0 + c) * rows + i0;
-                for (r, out) in columns[start..start + height].iter_mut().enumerate() {
-                    *out = tile[r][c];
+                let column = &mut columns[start..start + height];
+                if let Ok(column) = <&mut [T; TILE]>::try_from(&mut *column) {
+                    *column = std::array::from_fn(|r| tile[r][c]);
+                } else {
+                    for (r, out) in column.iter_mut().enumerate() {
+                        *out = tile[r][c];
+                    }
                 }
             }
         }
@@ -252,9 +277,10 @@ fn transpose_rows<T: Real>(
 /// a NaN.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 fn row_ranges<T: Real>(values: &[T], n: usize, out: &mut Vec<(T, T)>) -> bool {
-    const LANES: usize = 8;
+    // One AVX-512 vector of `f32`.
+    const LANES: usize = 16;
     for row in values.chunks_exact(n) {
-        // Eight running extremes and sums, so that the loop vectorises.
+        // Sixteen running extremes and sums, so that the loop vectorises.
         let (mut lo, mut hi, mut sum) = ([row[0]; LANES], [row[0]; LANES], [T::ZERO; LANES]);
         let (body, tail) = row.split_at(n - n % LANES);
         for block in body.chunks_exact(LANES) {

@@ -369,10 +369,7 @@ fn few_cols<S: Real, T: Real, const C: usize>(rows: usize, src: &[S], lds: usize
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 pub(crate) fn round_to_f32(src: &[f64], dst: &mut Vec<f32>) {
     dst.clear();
-    dst.resize(src.len(), 0.0);
-    for (d, &s) in dst.iter_mut().zip(src) {
-        *d = s as f32;
-    }
+    dst.extend(src.iter().map(|&s| s as f32));
 }
 
 /// `c ← max(c, 0)`, with the same comparison as `Activation::apply`.

@@ -246,15 +246,17 @@ struct GridScratch<T> {
 }
 
 thread_local! {
-    static SCRATCH: Cell<Scratch> = Cell::new(Scratch::default());
+    // Boxed, so that taking it moves a pointer rather than the buffers' headers (1.6 kB,
+    // moved twice per call, showed in profiles of the SMC update).
+    static SCRATCH: Cell<Option<Box<Scratch>>> = const { Cell::new(None) };
 }
 
 /// Runs `f` with this thread's scratch buffers. They are moved out for the duration, so a
 /// re-entrant call (e.g. from inside a cotangent callback) just gets fresh buffers.
 fn with_scratch<T>(f: impl FnOnce(&mut Scratch) -> T) -> T {
-    let mut s = SCRATCH.take();
+    let mut s = SCRATCH.take().unwrap_or_default();
     let r = f(&mut s);
-    SCRATCH.set(s);
+    SCRATCH.set(Some(s));
     r
 }
 
