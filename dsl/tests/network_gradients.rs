@@ -880,12 +880,14 @@ fn latent_grid_pass_on_nearby_latents_equals_the_full_batch() {
             latents: &latents,
         };
         assert_grid_pass_is_the_batch(&net, &p, &grid, precision, &format!("case {case}"));
-        // Then 21 latents elsewhere, on the buffers the pass above filled: its chunk's sign
-        // ranges, folded weights and padding must not carry over.
-        let latents: Vec<f64> = uniform(&mut r, 21 * 2, 0.02)
+        // Then 150 latents elsewhere, on the buffers the pass above filled (its chunk's sign
+        // ranges, folded weights and padding must not carry over): three runs of the pass
+        // (64 + 64 + 22), nearby within each run, the runs 0.3 apart.
+        assert_eq!(ofm_dsl::network::LATENT_CHUNK, 64);
+        let latents: Vec<f64> = uniform(&mut r, 150 * 2, 0.02)
             .iter()
             .enumerate()
-            .map(|(i, u)| [-0.5, 0.6][i % 2] + u)
+            .map(|(i, u)| [-0.5, 0.6][i % 2] + 0.3 * (i / 128) as f64 + u)
             .collect();
         let grid = ofm_dsl::network::LatentGrid {
             contexts: &contexts,

@@ -78,21 +78,18 @@ pub(crate) struct FoldedSecondLayer<T> {
     inputs: Aligned<T>,
     mixed: Vec<usize>,
     on: Vec<usize>,
+    /// The first layer's width.
+    m0: usize,
     d: usize,
     n_z: usize,
     stride: usize,
 }
 
 impl<T: Real> FoldedSecondLayer<T> {
-    /// Starts a grid pass: the varying latents `d × n_z` (feature-major) and the second
-    /// layer's weights on the first. The folded inputs' rows are `stride ≥ n_z` apart.
-    pub fn start(
-        &mut self,
-        layers: &TwoLayers<'_, T>,
-        latents: &[T],
-        (d, n_z, stride): (usize, usize, usize),
-    ) {
+    /// Starts a grid pass: the second layer's weights on the first, by columns.
+    pub fn start(&mut self, layers: &TwoLayers<'_, T>) {
         let (m0, m1) = layers.widths;
+        self.m0 = m0;
         // Every element is written by the transpose.
         self.columns.resize(m0 * m1, T::ZERO);
         transpose_rows(
@@ -101,12 +98,17 @@ impl<T: Real> FoldedSecondLayer<T> {
             (m1, m0),
             &mut self.columns,
         );
+    }
+
+    /// Starts a run of the pass's latents: `d × n_z` (feature-major), whose folded inputs'
+    /// rows are `stride ≥ n_z` apart. Every block is registered afresh.
+    pub fn start_run(&mut self, latents: &[T], (d, n_z, stride): (usize, usize, usize)) {
         self.blocks
             .iter_mut()
             .for_each(|b| b.state = BlockState::Unregistered);
         // The latent rows are written here and the mixed rows' first `n_z` columns by `plan`;
         // only the padding past them must read zero.
-        self.inputs.resize_for_overwrite((d + m0) * stride);
+        self.inputs.resize_for_overwrite((d + self.m0) * stride);
         for row in self.inputs.chunks_exact_mut(stride) {
             row[n_z..].fill(T::ZERO);
         }
@@ -598,7 +600,8 @@ mod tests {
         };
         for stride in [n_z, n_z.next_multiple_of(PAD)] {
             let mut fold = FoldedSecondLayer::<T>::default();
-            fold.start(&layers, &cast(&latents), (d, n_z, stride));
+            fold.start(&layers);
+            fold.start_run(&cast(&latents), (d, n_z, stride));
             fold.register_block(&layers, 0, &[0], &cast(&latent_terms));
             let k = fold
                 .plan(
@@ -662,7 +665,8 @@ mod tests {
         }
         // A NaN latent term leaves the block to the dense product.
         let mut fold = FoldedSecondLayer::<T>::default();
-        fold.start(&layers, &cast(&latents), (d, n_z, n_z));
+        fold.start(&layers);
+        fold.start_run(&cast(&latents), (d, n_z, n_z));
         let mut poisoned = cast(&latent_terms);
         poisoned[5] = T::from_f64(f64::NAN);
         fold.register_block(&layers, 0, &[0], &poisoned);

@@ -8,8 +8,8 @@ use super::dense::{Dense, Layer, Stack, Tape};
 use super::fold::{self, FoldedSecondLayer, FusedOutput, TwoLayers};
 use super::kernel::{self, Real};
 use super::{
-    Batch, BatchGrads, BindError, IoDims, LatentGrid, Network, ObjectCount, ParamLayout, Precision,
-    Sample,
+    Batch, BatchGrads, BindError, IoDims, LATENT_CHUNK, LatentGrid, Network, ObjectCount,
+    ParamLayout, Precision, Sample,
 };
 use crate::scalar::Scalar;
 use rand::Rng;
@@ -345,9 +345,6 @@ impl Mlp {
                 }
             }
         }
-        s.latents.clear();
-        s.latents.resize(d * n_z, T::ZERO);
-        transpose_into(n_z, d, grid.latents, &mut s.latents);
         // Which block of a layer's latent terms each context adds: its slot's; for a context with
         // several varying slots, a block after the k slots' holding their sum; for one with
         // none, the all-zero last block.
@@ -428,12 +425,7 @@ impl Mlp {
             for (row, &b) in terms.context.chunks_exact_mut(n_t).zip(bias) {
                 row.iter_mut().for_each(|v| *v += b);
             }
-            if !(folds && l == 1) {
-                let latents = (&s.latents[..], d, n_z);
-                blocks.latent_terms(m, latent_weights(l), latents, &mut terms.latent);
-            }
         }
-        let mut second_terms_ready = !folds;
         let two_layers = folds.then(|| {
             let (first, second) = (&layers[0], &layers[1]);
             TwoLayers {
@@ -451,136 +443,172 @@ impl Mlp {
             && layers.len() == 3
             && layers[1].act == super::Activation::Relu
             && io.outputs <= fold::FUSED_OUTPUTS;
-        let padded = if fused {
-            n_z.next_multiple_of(fold::PAD)
-        } else {
-            n_z
-        };
         if let Some(two) = &two_layers {
-            s.fold.start(two, &s.latents, (d, n_z, padded));
-            let block_len = two.widths.0 * n_z;
-            for &block in &latent_of {
-                let slots = if block < k {
-                    std::slice::from_ref(&block)
-                } else if block < zero_block {
-                    sums[block - k]
-                } else {
-                    continue;
-                };
-                let terms = &s.terms[0].latent[block * block_len..(block + 1) * block_len];
-                s.fold.register_block(two, block, slots, terms);
-            }
+            s.fold.start(two);
         }
-        // The per-pair part one context at a time, so that a layer's activations stay in cache
-        // and its terms are added as the product stores them.
-        let o = io.outputs;
-        for (t, &block) in latent_of.iter().enumerate() {
-            let mut first_layer = 0;
+        // The latents a run of `LATENT_CHUNK` at a time: the fold classifies the first layer's
+        // rows over one run, and everything above, which depends on the contexts alone, is
+        // shared by all runs.
+        for run in (0..n_z).step_by(LATENT_CHUNK) {
+            let n_c = LATENT_CHUNK.min(n_z - run);
+            s.latents.clear();
+            s.latents.resize(d * n_c, T::ZERO);
+            transpose_into(
+                n_c,
+                d,
+                &grid.latents[run * d..(run + n_c) * d],
+                &mut s.latents,
+            );
+            for (l, (layer, terms)) in layers.iter().zip(&mut s.terms).enumerate() {
+                if !(folds && l == 1) {
+                    let latents = (&s.latents[..], d, n_c);
+                    blocks.latent_terms(
+                        layer.dense.outputs,
+                        latent_weights(l),
+                        latents,
+                        &mut terms.latent,
+                    );
+                }
+            }
+            let mut second_terms_ready = !folds;
+            let padded = if fused {
+                n_c.next_multiple_of(fold::PAD)
+            } else {
+                n_c
+            };
             if let Some(two) = &two_layers {
-                let (m0, m1) = two.widths;
-                let contexts = (&s.terms[0].context[t..], &s.terms[1].context[t..], n_t);
-                let latent0 = &s.terms[0].latent[block * m0 * n_z..(block + 1) * m0 * n_z];
-                if let Some(inner) = s.fold.plan(two, block, contexts, latent0) {
-                    if fused {
-                        let (w, bias, inputs) = s.fold.product(inner);
-                        let out_layer = &layers[2];
-                        if s.next.len() < o * padded {
-                            s.next.resize(o * padded, T::ZERO);
-                        }
-                        FusedOutput {
-                            m1,
-                            n: padded,
-                            k: inner,
-                            weights: w,
-                            bias,
-                            inputs,
-                            w2: out_layer.dense.weights(out_layer.params(params)),
-                            w2_stride: out_layer.dense.inputs,
-                            outputs: o,
-                            out: &mut s.next[..o * padded],
-                        }
-                        .run();
-                        // The output layer's context and latent terms, summed first as the
-                        // grid epilogue sums them.
-                        let terms = &s.terms[2];
-                        let latent = &terms.latent[block * o * n_z..(block + 1) * o * n_z];
-                        if s.hidden.len() < o * n_z {
-                            s.hidden.resize(o * n_z, T::ZERO);
-                        }
-                        for r in 0..o {
-                            let c = terms.context[r * n_t + t];
-                            let product = &s.next[r * padded..r * padded + n_z];
-                            let row = &mut s.hidden[r * n_z..(r + 1) * n_z];
-                            add_terms(row, product, c, &latent[r * n_z..(r + 1) * n_z]);
-                        }
-                        kernel::activate(out_layer.act, &mut s.hidden[..o * n_z]);
-                        first_layer = 3;
+                s.fold.start_run(&s.latents, (d, n_c, padded));
+                let block_len = two.widths.0 * n_c;
+                for &block in &latent_of {
+                    let slots = if block < k {
+                        std::slice::from_ref(&block)
+                    } else if block < zero_block {
+                        sums[block - k]
                     } else {
-                        if s.hidden.len() < m1 * n_z {
-                            s.hidden.resize(m1 * n_z, T::ZERO);
+                        continue;
+                    };
+                    let terms = &s.terms[0].latent[block * block_len..(block + 1) * block_len];
+                    s.fold.register_block(two, block, slots, terms);
+                }
+            }
+            // The per-pair part one context at a time, so that a layer's activations stay in cache
+            // and its terms are added as the product stores them.
+            let o = io.outputs;
+            for (t, &block) in latent_of.iter().enumerate() {
+                let mut first_layer = 0;
+                if let Some(two) = &two_layers {
+                    let (m0, m1) = two.widths;
+                    let contexts = (&s.terms[0].context[t..], &s.terms[1].context[t..], n_t);
+                    let latent0 = &s.terms[0].latent[block * m0 * n_c..(block + 1) * m0 * n_c];
+                    if let Some(inner) = s.fold.plan(two, block, contexts, latent0) {
+                        if fused {
+                            let (w, bias, inputs) = s.fold.product(inner);
+                            let out_layer = &layers[2];
+                            if s.next.len() < o * padded {
+                                s.next.resize(o * padded, T::ZERO);
+                            }
+                            FusedOutput {
+                                m1,
+                                n: padded,
+                                k: inner,
+                                weights: w,
+                                bias,
+                                inputs,
+                                w2: out_layer.dense.weights(out_layer.params(params)),
+                                w2_stride: out_layer.dense.inputs,
+                                outputs: o,
+                                out: &mut s.next[..o * padded],
+                            }
+                            .run();
+                            // The output layer's context and latent terms, summed first as the
+                            // grid epilogue sums them.
+                            let terms = &s.terms[2];
+                            let latent = &terms.latent[block * o * n_c..(block + 1) * o * n_c];
+                            if s.hidden.len() < o * n_c {
+                                s.hidden.resize(o * n_c, T::ZERO);
+                            }
+                            for r in 0..o {
+                                let c = terms.context[r * n_t + t];
+                                let product = &s.next[r * padded..r * padded + n_c];
+                                let row = &mut s.hidden[r * n_c..(r + 1) * n_c];
+                                add_terms(row, product, c, &latent[r * n_c..(r + 1) * n_c]);
+                            }
+                            kernel::activate(out_layer.act, &mut s.hidden[..o * n_c]);
+                            first_layer = 3;
+                        } else {
+                            if s.hidden.len() < m1 * n_c {
+                                s.hidden.resize(m1 * n_c, T::ZERO);
+                            }
+                            let (w, bias, inputs) = s.fold.product(inner);
+                            let relu = layers[1].act == super::Activation::Relu;
+                            blocked::gemm(
+                                m1,
+                                n_c,
+                                inner,
+                                kernel::Strided::transposed(w, m1),
+                                inputs,
+                                &mut s.hidden[..m1 * n_c],
+                                false,
+                                Epilogue::Bias { bias, relu },
+                            );
+                            if !relu {
+                                kernel::activate(layers[1].act, &mut s.hidden[..m1 * n_c]);
+                            }
+                            first_layer = 2;
                         }
-                        let (w, bias, inputs) = s.fold.product(inner);
-                        let relu = layers[1].act == super::Activation::Relu;
-                        blocked::gemm(
-                            m1,
-                            n_z,
-                            inner,
-                            kernel::Strided::transposed(w, m1),
-                            inputs,
-                            &mut s.hidden[..m1 * n_z],
-                            false,
-                            Epilogue::Bias { bias, relu },
-                        );
-                        if !relu {
-                            kernel::activate(layers[1].act, &mut s.hidden[..m1 * n_z]);
-                        }
-                        first_layer = 2;
                     }
                 }
-            }
-            if first_layer == 0 && !second_terms_ready {
-                // This context runs the dense product, which adds the second layer's terms.
-                let (m, latents) = (layers[1].dense.outputs, (&s.latents[..], d, n_z));
-                blocks.latent_terms(m, latent_weights(1), latents, &mut s.terms[1].latent);
-                second_terms_ready = true;
-            }
-            for (l, (layer, terms)) in layers.iter().zip(&s.terms).enumerate().skip(first_layer) {
-                let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
-                let w = layer.dense.weights(layer.params(params));
-                if s.next.len() < m * n_z {
-                    s.next.resize(m * n_z, T::ZERO);
+                if first_layer == 0 && !second_terms_ready {
+                    // This context runs the dense product, which adds the second layer's terms.
+                    let (m, latents) = (layers[1].dense.outputs, (&s.latents[..], d, n_c));
+                    blocks.latent_terms(m, latent_weights(1), latents, &mut s.terms[1].latent);
+                    second_terms_ready = true;
                 }
-                let next = &mut s.next[..m * n_z];
-                let relu = layer.act == super::Activation::Relu;
-                let latent = &terms.latent[block * m * n_z..(block + 1) * m * n_z];
-                if l == 0 {
-                    kernel::grid_terms((m, n_z), next, (&terms.context[t..], n_t), latent, relu);
-                } else {
-                    // Later layers read the previous hidden layer through their first
-                    // `inputs − extra` columns.
-                    let epilogue = Epilogue::Grid {
-                        context: &terms.context[t..],
-                        stride: n_t,
-                        latent,
-                        relu,
-                    };
-                    let w = kernel::Strided::rows(w, inputs);
-                    let hidden_width = inputs - extra;
-                    blocked::gemm(m, n_z, hidden_width, w, &s.hidden, next, false, epilogue);
+                for (l, (layer, terms)) in layers.iter().zip(&s.terms).enumerate().skip(first_layer)
+                {
+                    let (m, inputs) = (layer.dense.outputs, layer.dense.inputs);
+                    let w = layer.dense.weights(layer.params(params));
+                    if s.next.len() < m * n_c {
+                        s.next.resize(m * n_c, T::ZERO);
+                    }
+                    let next = &mut s.next[..m * n_c];
+                    let relu = layer.act == super::Activation::Relu;
+                    let latent = &terms.latent[block * m * n_c..(block + 1) * m * n_c];
+                    if l == 0 {
+                        kernel::grid_terms(
+                            (m, n_c),
+                            next,
+                            (&terms.context[t..], n_t),
+                            latent,
+                            relu,
+                        );
+                    } else {
+                        // Later layers read the previous hidden layer through their first
+                        // `inputs − extra` columns.
+                        let epilogue = Epilogue::Grid {
+                            context: &terms.context[t..],
+                            stride: n_t,
+                            latent,
+                            relu,
+                        };
+                        let w = kernel::Strided::rows(w, inputs);
+                        let hidden_width = inputs - extra;
+                        blocked::gemm(m, n_c, hidden_width, w, &s.hidden, next, false, epilogue);
+                    }
+                    if !relu {
+                        kernel::activate(layer.act, next);
+                    }
+                    std::mem::swap(&mut s.hidden, &mut s.next);
                 }
-                if !relu {
-                    kernel::activate(layer.act, next);
-                }
-                std::mem::swap(&mut s.hidden, &mut s.next);
+                let rows = t * n_z + run..t * n_z + run + n_c;
+                kernel::transpose_convert(
+                    o,
+                    n_c,
+                    &s.hidden,
+                    n_c,
+                    &mut out[rows.start * o..rows.end * o],
+                );
             }
-            let rows = t * n_z..(t + 1) * n_z;
-            kernel::transpose_convert(
-                o,
-                n_z,
-                &s.hidden,
-                n_z,
-                &mut out[rows.start * o..rows.end * o],
-            );
         }
     }
 }

@@ -216,6 +216,13 @@ impl Batch {
     }
 }
 
+/// The run of latents over which a network's grid pass may share work between nearby latents:
+/// the MLP's pass with a ReLU first layer classifies that layer's rows over each run of this
+/// many latents (from the first) and skips the rows that keep their sign over the run, so a
+/// caller that orders its latents into compact runs of this length (an SMC cloud in locality
+/// order) saves the most. The outputs do not depend on the order beyond rounding.
+pub const LATENT_CHUNK: usize = 64;
+
 /// Every pairing of one varying object's latent vectors with a set of contexts — the inputs of
 /// an SMC likelihood, where each particle `z_p` meets every past observation `t`.
 ///

@@ -33,6 +33,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::target::{LatentTarget, log_prior_and_grad};
+use ofm_dsl::network::LATENT_CHUNK;
 
 pub mod ibis;
 pub mod moves;
@@ -361,9 +362,16 @@ pub struct Cloud {
     log_lik: Vec<f64>,
 }
 
-/// Particles per call of [`LatentTarget::log_likelihood_batch`]. Fixed, so that results never
-/// depend on the thread count.
-const BATCH: usize = 64;
+/// Particles per cell of the [`locality_order`]: the network grid pass's run
+/// ([`LATENT_CHUNK`]), over which it skips the ReLUs that keep their sign.
+const RUN: usize = LATENT_CHUNK;
+
+/// Particles per call of [`LatentTarget::log_likelihood_batch`]: whole runs, so that each call's
+/// runs are cells of the order; several, so that a call's setup (per network member, the
+/// parameters' conversion and the terms that depend on the observations alone) is shared by
+/// them. Fixed, so that results never depend on the thread count.
+const BATCH: usize = RUNS_PER_BATCH * RUN;
+const RUNS_PER_BATCH: usize = 4;
 
 /// `out[p] = Σ_{t ∈ range} log p(y_t | z_p)` for every particle, in parallel chunks, checked.
 pub(crate) fn batch_log_likelihood<T: LatentTarget + ?Sized>(
@@ -401,14 +409,14 @@ pub(crate) fn chunked_log_likelihood<T: LatentTarget + ?Sized>(
     }
 }
 
-/// The particles (rows of `particles`, `dim` wide) ordered so that each run of [`BATCH`] holds
-/// nearby ones: a k-d split, each cell halved at a multiple of `BATCH` along its widest
+/// The particles (rows of `particles`, `dim` wide) ordered so that each run of [`RUN`] holds
+/// nearby ones: a k-d split, each cell halved at a multiple of `RUN` along its widest
 /// coordinate, ties by index. A network target's batched pass skips the work its ReLUs do not
 /// vary within a batch, and a compact batch leaves most of them fixed. The order is a function
 /// of the particles alone, so results stay independent of the thread count.
 pub(crate) fn locality_order(particles: &[f64], dim: usize) -> Vec<usize> {
     fn split(order: &mut [usize], particles: &[f64], dim: usize) {
-        if order.len() <= BATCH {
+        if order.len() <= RUN {
             return;
         }
         let coordinate = |p: usize, axis: usize| particles[p * dim + axis];
@@ -426,7 +434,7 @@ pub(crate) fn locality_order(particles: &[f64], dim: usize) -> Vec<usize> {
                 if s > best.1 { (axis, s) } else { best }
             })
             .0;
-        let mid = (order.len() / 2).div_ceil(BATCH) * BATCH;
+        let mid = (order.len() / 2).div_ceil(RUN) * RUN;
         order.select_nth_unstable_by(mid, |&a, &b| {
             coordinate(a, axis)
                 .total_cmp(&coordinate(b, axis))
@@ -926,7 +934,7 @@ pub fn step<M: FeynmanKac>(
 mod tests {
     use super::*;
 
-    /// The locality order is a permutation whose runs of `BATCH` are whole k-d cells, and
+    /// The locality order is a permutation whose runs of `RUN` are whole k-d cells, and
     /// compact: on 1000 uniform points of the unit square the runs' bounding boxes do not
     /// overlap (a run straddling two cells would overlap its neighbours'), and each is a small
     /// part of the square (a cell of 64 points has about 1/16 of the area, so well under 1/4;
@@ -951,7 +959,7 @@ mod tests {
             let ((x0, x1), (y0, y1)) = (range(run, 0), range(run, 1));
             (x1 - x0) * (y1 - y0)
         };
-        let runs: Vec<&[usize]> = order.chunks(BATCH).collect();
+        let runs: Vec<&[usize]> = order.chunks(RUN).collect();
         for (i, run) in runs.iter().enumerate() {
             assert!(
                 area(run) < 0.25,
@@ -966,7 +974,7 @@ mod tests {
                 assert!(apart, "runs {i} and {j} overlap");
             }
         }
-        assert!(area(&(0..BATCH).collect::<Vec<_>>()) > 0.8);
+        assert!(area(&(0..RUN).collect::<Vec<_>>()) > 0.8);
         // The same particles give the same order; no particles, none.
         assert_eq!(locality_order(&points, 2), order);
         assert!(locality_order(&[], 2).is_empty());
