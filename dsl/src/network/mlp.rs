@@ -817,7 +817,9 @@ impl Network for Mlp {
         with_scratch(|s| {
             let o = self.io().outputs;
             let n = grid.len();
-            out.clear();
+            // The pass writes every pair, so only growth needs filling (the SMC's calls reuse
+            // one buffer per member at one size).
+            out.truncate(n * o);
             out.resize(n * o, 0.0);
             if n == 0 {
                 return;
