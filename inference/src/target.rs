@@ -30,7 +30,8 @@ pub trait LatentTarget: Sync {
     /// pass). The engines call it on chunks of nearby particles whose make-up is a function of
     /// the particles alone (never of the thread count), so the value for a particle may depend
     /// on the other particles of its batch through rounding only: a network's grid pass, for
-    /// one, skips the ReLUs that keep their sign over the batch.
+    /// one, skips the ReLUs that keep their sign over each run of
+    /// [`LATENT_CHUNK`](ofm_dsl::network::LATENT_CHUNK) particles of the batch.
     fn log_likelihood_batch(&self, particles: &[f64], range: Range<usize>, out: &mut [f64]) {
         let d = self.dim();
         if d == 0 {

@@ -302,7 +302,8 @@ impl Mlp {
     /// on the previous hidden layer times its value, plus a context term `c` (bias and the
     /// fixed objects' inputs) and a latent term `d` (the weights on the varying slots times
     /// `z_p`). Only the first is per pair, so the first layer needs no per-pair product at all
-    /// and later layers multiply the hidden width only.
+    /// and later layers multiply the hidden width only. The context terms are computed once per
+    /// call, the latent terms and the per-pair part once per run of [`LATENT_CHUNK`] latents.
     fn grid_pass<T: Real>(
         &self,
         params: &[T],

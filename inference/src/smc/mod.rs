@@ -412,7 +412,7 @@ pub(crate) fn chunked_log_likelihood<T: LatentTarget + ?Sized>(
 /// The particles (rows of `particles`, `dim` wide) ordered so that each run of [`RUN`] holds
 /// nearby ones: a k-d split, each cell halved at a multiple of `RUN` along its widest
 /// coordinate, ties by index. A network target's batched pass skips the work its ReLUs do not
-/// vary within a batch, and a compact batch leaves most of them fixed. The order is a function
+/// vary within a run, and a compact run leaves most of them fixed. The order is a function
 /// of the particles alone, so results stay independent of the thread count.
 pub(crate) fn locality_order(particles: &[f64], dim: usize) -> Vec<usize> {
     fn split(order: &mut [usize], particles: &[f64], dim: usize) {
