@@ -848,8 +848,8 @@ fn latent_grid_pass_equals_the_full_batch() {
 /// over the chunk and the grid pass folds them away (the blocked product of the folded second
 /// layer, or that product fused with a narrow output layer); the outputs stay those of the full
 /// batch, for one, two and three hidden layers, narrow and wide outputs, one or several varying
-/// slots, both precisions and a chunk that is not a whole number of vectors; then again on
-/// another chunk with the buffers of the first.
+/// slots, both precisions and a chunk that is not a whole number of vectors; then on a cloud
+/// of three runs of the pass elsewhere, with the buffers of the first.
 #[test]
 fn latent_grid_pass_on_nearby_latents_equals_the_full_batch() {
     let mut r = rng(41);
