@@ -39,7 +39,7 @@ pub(crate) struct TwoLayers<'a, T> {
     pub widths: (usize, usize),
 }
 
-/// Whether a block of the grid pass has been registered in this pass.
+/// Whether a block of the grid pass has been registered in this run of latents.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 enum BlockState {
     #[default]
@@ -49,16 +49,19 @@ enum BlockState {
     Ready,
 }
 
-/// One block of varying slots: the latent weights of both layers, summed over the slots. The
-/// buffers outlive a pass, so that registering a block allocates nothing.
+/// One block of varying slots: the latent weights of both layers, summed over the slots once
+/// per pass, and the first layer's row ranges over the run. The buffers outlive a pass, so
+/// that registering a block allocates nothing.
 #[derive(Debug, Default)]
 struct BlockWeights<T> {
     state: BlockState,
+    /// Whether `first` and `second` hold this pass's sums.
+    summed: bool,
     /// `V₀`, row-major `m₀ × d`.
     first: Vec<T>,
     /// `V₁` by columns, `d × m₁` (zero where the second layer reads no latents).
     second: Vec<T>,
-    /// Each first-layer row's least and greatest latent term over the chunk.
+    /// Each first-layer row's least and greatest latent term over the run.
     range: Vec<(T, T)>,
 }
 
@@ -98,6 +101,7 @@ impl<T: Real> FoldedSecondLayer<T> {
             (m1, m0),
             &mut self.columns,
         );
+        self.blocks.iter_mut().for_each(|b| b.summed = false);
     }
 
     /// Starts a run of the pass's latents: `d × n_z` (feature-major), whose folded inputs'
@@ -122,8 +126,8 @@ impl<T: Real> FoldedSecondLayer<T> {
         (self.d, self.n_z, self.stride) = (d, n_z, stride);
     }
 
-    /// Registers, once per pass, the block of the grid pass whose contexts vary `slots`, with
-    /// its first-layer latent terms `latent_terms` (`m₀ × n_z`).
+    /// Registers, once per run, the block of the grid pass whose contexts vary `slots`, with
+    /// its first-layer latent terms over the run `latent_terms` (`m₀ × n_z`).
     pub fn register_block(
         &mut self,
         layers: &TwoLayers<'_, T>,
@@ -144,6 +148,11 @@ impl<T: Real> FoldedSecondLayer<T> {
             weights.state = BlockState::Dense;
             return;
         }
+        weights.state = BlockState::Ready;
+        if weights.summed {
+            return;
+        }
+        weights.summed = true;
         weights.first.clear();
         weights.first.resize(m0 * d, T::ZERO);
         weights.second.clear();
@@ -162,7 +171,6 @@ impl<T: Real> FoldedSecondLayer<T> {
                 }
             }
         }
-        weights.state = BlockState::Ready;
     }
 
     /// Classifies the first layer's rows at one context and, when folding shrinks the

@@ -379,9 +379,9 @@ impl Mlp {
             adds_zero_block,
         };
         // Where the first layer is a ReLU, the second layer's product can skip the first
-        // layer's rows that keep their sign over the chunk (see `fold`); the folded product
-        // carries the second layer's latent term itself, so that layer's latent terms are only
-        // computed once a context needs the dense product.
+        // layer's rows that keep their sign over a run of latents (see `fold`); the folded
+        // product carries the second layer's latent term itself, so that layer's latent terms
+        // are only computed once a context needs the dense product.
         let folds = layers.len() >= 2 && layers[0].act == super::Activation::Relu && d > 0;
         // Layer `l`'s weights from its first column that reads latents (the first layer's
         // latent block, or the re-injected rows after the hidden ones) with their row stride;
@@ -447,6 +447,7 @@ impl Mlp {
         if let Some(two) = &two_layers {
             s.fold.start(two);
         }
+        let o = io.outputs;
         // The latents a run of `LATENT_CHUNK` at a time: the fold classifies the first layer's
         // rows over one run, and everything above, which depends on the contexts alone, is
         // shared by all runs.
@@ -494,7 +495,6 @@ impl Mlp {
             }
             // The per-pair part one context at a time, so that a layer's activations stay in cache
             // and its terms are added as the product stores them.
-            let o = io.outputs;
             for (t, &block) in latent_of.iter().enumerate() {
                 let mut first_layer = 0;
                 if let Some(two) = &two_layers {
