@@ -167,15 +167,19 @@ pub trait Likelihood: Clone + Debug + Send + Sync {
         mixture.value()
     }
     /// [`log_mean_likelihood`](Likelihood::log_mean_likelihood) for many rows at once: `out[r]`
-    /// for outcome `ys[r]`, where `members[m]` holds member m's outputs row-major
-    /// (`rows × n_outputs`). The default loops over rows; the Gaussian head runs vectorised
-    /// passes over blocks of rows.
+    /// for outcome `ys[r]`, where `members[m]` holds member m's outputs *output-major*
+    /// (`n_outputs × rows`: output `j` of row `r` at `j·rows + r`, as
+    /// [`Network::forward_latent_grid`](crate::network::Network::forward_latent_grid) writes
+    /// them). The default loops over rows; the Gaussian head runs vectorised passes over
+    /// blocks of rows.
     fn log_mean_likelihood_rows(&self, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
-        let k = self.n_outputs().max(1);
+        let (k, rows) = (self.n_outputs().max(1), ys.len());
         let mut pair = vec![0.0; members.len() * k];
         for (r, (o, &y)) in out.iter_mut().zip(ys).enumerate() {
             for (dst, member) in pair.chunks_exact_mut(k).zip(members) {
-                dst.copy_from_slice(&member[r * k..(r + 1) * k]);
+                for (j, v) in dst.iter_mut().enumerate() {
+                    *v = member[j * rows + r];
+                }
             }
             *o = self.log_mean_likelihood(&pair, y);
         }
@@ -363,28 +367,34 @@ fn heteroscedastic_rows(min_scale: f64, outputs: &[f64], ys: &[f64], grads: &mut
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 fn gaussian_mixture_rows(scale: GaussianScale, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
     const B: usize = MIXTURE_BLOCK;
+    let rows = ys.len();
     let log_norm = (members.len() as f64).ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
     let mut q = vec![[0.0; B]; members.len()];
     let mut inv_sigma = vec![[0.0; B]; members.len()];
+    // A block of rows of one output, zero past the rows given: whole blocks copy with fixed
+    // indices, which vectorise.
+    let block_of = |values: &[f64]| -> [f64; B] {
+        <[f64; B]>::try_from(values).unwrap_or_else(|_| {
+            let mut block = [0.0; B];
+            block[..values.len()].copy_from_slice(values);
+            block
+        })
+    };
     for (block, (ys, out)) in ys.chunks(B).zip(out.chunks_mut(B)).enumerate() {
         let (start, len) = (block * B, ys.len());
-        let mut y = [0.0; B];
-        y[..len].copy_from_slice(ys);
+        let y = block_of(ys);
         let mut shift = [f64::NEG_INFINITY; B];
         for ((member, q_m), w_m) in members.iter().zip(&mut q).zip(&mut inv_sigma) {
-            let (mut mean, mut sigma) = ([0.0; B], [1.0; B]);
+            let mean = block_of(&member[start..start + len]);
+            let mut sigma = [1.0; B];
             match scale {
                 GaussianScale::Heteroscedastic { min_scale } => {
-                    let log_scale;
-                    (mean, log_scale) = split_pairs::<B>(&member[start * 2..(start + len) * 2]);
+                    let log_scale = block_of(&member[rows + start..rows + start + len]);
                     for l in 0..B {
                         sigma[l] = exp_vectorisable(log_scale[l]) + min_scale;
                     }
                 }
-                GaussianScale::Fixed { sigma: fixed } => {
-                    mean[..len].copy_from_slice(&member[start..start + len]);
-                    sigma = [fixed; B];
-                }
+                GaussianScale::Fixed { sigma: fixed } => sigma = [fixed; B],
             }
             for l in 0..B {
                 // One division per term: u by the reciprocal.
@@ -714,7 +724,17 @@ mod tests {
             }
             members[2][17 * k] = f64::NAN;
             let ys: Vec<f64> = (0..rows).map(|r| (r % 2) as f64).collect();
-            let views: Vec<&[f64]> = members.iter().map(Vec::as_slice).collect();
+            // Output-major, as the grid pass writes them.
+            let by_output: Vec<Vec<f64>> = members
+                .iter()
+                .map(|m| {
+                    (0..k)
+                        .flat_map(|j| m.iter().skip(j).step_by(k))
+                        .copied()
+                        .collect()
+                })
+                .collect();
+            let views: Vec<&[f64]> = by_output.iter().map(Vec::as_slice).collect();
             let mut got = vec![0.0; rows];
             head.log_mean_likelihood_rows(&views, &ys, &mut got);
             for r in 0..rows {

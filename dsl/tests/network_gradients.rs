@@ -774,6 +774,7 @@ fn assert_grid_pass_is_the_batch(
 ) {
     let (mut want, mut got) = (Vec::new(), Vec::new());
     net.forward_batch(p, &grid.to_batch(), &mut want);
+    let want = output_major(&want, net.io().outputs);
     net.forward_latent_grid(p, grid, &mut got);
     assert_eq!(got.len(), want.len());
     let tol = if precision == Precision::F64 {
@@ -916,7 +917,16 @@ fn latent_grid_default_is_the_full_batch() {
     let (mut want, mut got) = (Vec::new(), Vec::new());
     net.forward_batch(&p, &grid.to_batch(), &mut want);
     net.forward_latent_grid(&p, &grid, &mut got);
-    assert_eq!(got, want);
+    assert_eq!(got, output_major(&want, net.io().outputs));
+}
+
+/// A batch's outputs (`rows × outputs`) output-major (`outputs × rows`), as the grid pass
+/// writes them.
+fn output_major(by_row: &[f64], outputs: usize) -> Vec<f64> {
+    (0..outputs)
+        .flat_map(|j| by_row.iter().skip(j).step_by(outputs))
+        .copied()
+        .collect()
 }
 
 /// The per-sample tape sizes that the commands bound before a large pass: the throwing MLP's

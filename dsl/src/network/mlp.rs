@@ -296,7 +296,7 @@ impl Mlp {
 }
 
 impl Mlp {
-    /// The outputs at every pair of `grid`, sample-major (`pairs × outputs`) into `out`.
+    /// The outputs at every pair of `grid`, output-major (`outputs × pairs`) into `out`.
     ///
     /// Layer `l`'s pre-activation at pair `(t, p)` is `W_h·h(t, p) + c(t) + d(p)`: the weights
     /// on the previous hidden layer times its value, plus a context term `c` (bias and the
@@ -601,14 +601,11 @@ impl Mlp {
                     }
                     std::mem::swap(&mut s.hidden, &mut s.next);
                 }
-                let rows = t * n_z + run..t * n_z + run + n_c;
-                kernel::transpose_convert(
-                    o,
-                    n_c,
-                    &s.hidden,
-                    n_c,
-                    &mut out[rows.start * o..rows.end * o],
-                );
+                // Output-major: output `j` of pair `t·n_z + p` at `j·n_t·n_z + t·n_z + p`.
+                for (j, values) in s.hidden.chunks_exact(n_c).take(o).enumerate() {
+                    let start = j * n_t * n_z + t * n_z + run;
+                    convert(values, &mut out[start..start + n_c]);
+                }
             }
         }
     }
@@ -683,6 +680,14 @@ impl GridBlocks<'_> {
 fn add_terms<T: Real>(row: &mut [T], product: &[T], context: T, latent: &[T]) {
     for ((y, &x), &l) in row.iter_mut().zip(product).zip(latent) {
         *y = x + (context + l);
+    }
+}
+
+/// `dst[i] = src[i]` as `f64`.
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn convert<T: Real>(src: &[T], dst: &mut [f64]) {
+    for (d, &v) in dst.iter_mut().zip(src) {
+        *d = v.to_f64();
     }
 }
 

@@ -418,14 +418,22 @@ pub trait Network: Clone + Debug + Send + Sync {
         }
     }
 
-    /// Outputs at every pair of `grid`, row-major with row `t·n_latents + p` for context `t`
-    /// and latent `p` (the row order of [`LatentGrid::to_batch`]).
+    /// Outputs at every pair of `grid`, *output-major*: output `j` of pair `r` at
+    /// `out[j·pairs + r]`, where pair `r = t·n_latents + p` is context `t` with latent `p` (the
+    /// row order of [`LatentGrid::to_batch`]). Each output is one contiguous run over the
+    /// pairs, as a vectorised likelihood reads it
+    /// ([`Likelihood::log_mean_likelihood_rows`](crate::outcome::Likelihood::log_mean_likelihood_rows)).
     ///
-    /// The default runs [`forward_batch`](Network::forward_batch) on the full batch. The MLP
-    /// overrides it to compute each layer's context-only and latent-only terms once rather than
-    /// once per pair, and to skip the ReLUs that do not change sign over the grid's latents.
+    /// The default runs [`forward_batch`](Network::forward_batch) on the full batch and
+    /// transposes it. The MLP overrides it to compute each layer's context-only and latent-only
+    /// terms once rather than once per pair, and to skip the ReLUs that do not change sign over
+    /// the grid's latents.
     fn forward_latent_grid(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f64>) {
-        self.forward_batch(params, &grid.to_batch(), out);
+        let mut by_pair = Vec::new();
+        self.forward_batch(params, &grid.to_batch(), &mut by_pair);
+        let outputs = self.io().outputs;
+        out.clear();
+        out.extend((0..outputs).flat_map(|j| by_pair.iter().skip(j).step_by(outputs.max(1))));
     }
 
     /// Reverse pass. Computes the batch's outputs, asks `cotangent(outputs, d_outputs)` for
