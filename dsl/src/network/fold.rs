@@ -175,14 +175,14 @@ impl<T: Real> FoldedSecondLayer<T> {
 
     /// Classifies the first layer's rows at one context and, when folding shrinks the
     /// product, fills the folded weights, bias and inputs and returns the inner dimension
-    /// `k`; `None` when the dense product is no longer. `context[j·stride]` and
-    /// `second_context[i·stride]` are the two layers' context terms (bias included),
+    /// `k`; `None` when the dense product is no longer. `context` (`m₀`) and
+    /// `second_context` (`m₁`) are the two layers' context terms (bias included),
     /// `latent_terms` the block's first-layer latent terms (`m₀ × n_z`).
     pub fn plan(
         &mut self,
         layers: &TwoLayers<'_, T>,
         block: usize,
-        (context, second_context, stride): (&[T], &[T], usize),
+        (context, second_context): (&[T], &[T]),
         latent_terms: &[T],
     ) -> Option<usize> {
         let ((m0, m1), d, n_z) = (layers.widths, self.d, self.n_z);
@@ -195,7 +195,7 @@ impl<T: Real> FoldedSecondLayer<T> {
         self.on.resize(m0, 0);
         let (mut n_mixed, mut n_on) = (0, 0);
         for (j, &(lo, hi)) in weights.range.iter().enumerate() {
-            let c = context[j * stride];
+            let c = context[j];
             // Zero for the whole chunk where the greatest pre-activation is not positive
             // (NaN included, as ReLU treats it).
             let (some, all) = (c + hi > T::ZERO, c + lo > T::ZERO);
@@ -213,20 +213,19 @@ impl<T: Real> FoldedSecondLayer<T> {
         // Every element is written below.
         self.weights.resize_for_overwrite(k * m1);
         self.bias.clear();
-        self.bias
-            .extend((0..m1).map(|i| second_context[i * stride]));
+        self.bias.extend_from_slice(&second_context[..m1]);
         fold_weights(
             (&self.columns, m1),
             weights,
             d,
             (&self.on, &self.mixed),
-            (context, stride),
+            context,
             (&mut self.weights, &mut self.bias),
         );
         let rows = self.inputs[d * self.stride..].chunks_exact_mut(self.stride);
         for (row, &j) in rows.zip(&self.mixed) {
             relu_row(
-                context[j * stride],
+                context[j],
                 &latent_terms[j * n_z..(j + 1) * n_z],
                 &mut row[..n_z],
             );
@@ -319,7 +318,7 @@ fn row_ranges<T: Real>(values: &[T], n: usize, out: &mut Vec<(T, T)>) -> bool {
 }
 
 /// The folded weights (`d` latent columns, then the mixed rows' columns; `m₁` each) and the
-/// folded bias (holding the second layer's context term on entry); `context[j·stride]` is the
+/// folded bias (holding the second layer's context term on entry); `context[j]` is the
 /// first layer's context term of row `j`.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 fn fold_weights<T: Real>(
@@ -327,7 +326,7 @@ fn fold_weights<T: Real>(
     block: &BlockWeights<T>,
     d: usize,
     (on, mixed): (&[usize], &[usize]),
-    (context, stride): (&[T], usize),
+    context: &[T],
     (weights, bias): (&mut [T], &mut [T]),
 ) {
     let column = |j: usize| &columns[j * m1..(j + 1) * m1];
@@ -338,7 +337,7 @@ fn fold_weights<T: Real>(
     for (folded, &j) in weights[d * m1..].chunks_exact_mut(m1).zip(mixed) {
         folded.copy_from_slice(column(j));
     }
-    add_columns(columns, m1, on, |j| context[j * stride], &mut bias[..m1]);
+    add_columns(columns, m1, on, |j| context[j], &mut bias[..m1]);
 }
 
 /// `target += Σ_{j ∈ rows} scale(j) · column j` (columns `m₁` long), a block of the target
@@ -615,7 +614,7 @@ mod tests {
                 .plan(
                     &layers,
                     0,
-                    (&cast(&context), &cast(&second_context), 1),
+                    (&cast(&context), &cast(&second_context)),
                     &cast(&latent_terms),
                 )
                 .expect("four mixed rows fold");
@@ -682,7 +681,7 @@ mod tests {
             fold.plan(
                 &layers,
                 0,
-                (&cast(&context), &cast(&second_context), 1),
+                (&cast(&context), &cast(&second_context)),
                 &poisoned
             )
             .is_none()

@@ -243,6 +243,8 @@ struct GridScratch<T> {
     next: Aligned<T>,
     /// The second layer with the first layer's settled ReLUs folded away.
     fold: FoldedSecondLayer<T>,
+    /// The first two layers' context terms context-major (`n_contexts × width`), for the fold.
+    context_major: [Vec<T>; 2],
 }
 
 thread_local! {
@@ -446,6 +448,13 @@ impl Mlp {
             && io.outputs <= fold::FUSED_OUTPUTS;
         if let Some(two) = &two_layers {
             s.fold.start(two);
+            // The fold reads every row of both layers' context terms at one context: each
+            // context's as one contiguous run (a column of `m × n_t` is a cache line per row).
+            for (l, major) in s.context_major.iter_mut().enumerate() {
+                let m = layers[l].dense.outputs;
+                major.resize(m * n_t, T::ZERO);
+                kernel::transpose_convert(m, n_t, &s.terms[l].context, n_t, major);
+            }
         }
         let o = io.outputs;
         // The latents a run of `LATENT_CHUNK` at a time: the fold classifies the first layer's
@@ -499,7 +508,10 @@ impl Mlp {
                 let mut first_layer = 0;
                 if let Some(two) = &two_layers {
                     let (m0, m1) = two.widths;
-                    let contexts = (&s.terms[0].context[t..], &s.terms[1].context[t..], n_t);
+                    let contexts = (
+                        &s.context_major[0][t * m0..(t + 1) * m0],
+                        &s.context_major[1][t * m1..(t + 1) * m1],
+                    );
                     let latent0 = &s.terms[0].latent[block * m0 * n_c..(block + 1) * m0 * n_c];
                     if let Some(inner) = s.fold.plan(two, block, contexts, latent0) {
                         if fused {
