@@ -185,7 +185,7 @@ fn throwing_files_round_trip_every_command() {
     let mut sg = SuggestArgs::new(&model_path, &smc_path, dir.join("candidates.csv"));
     sg.k = 5;
     sg.mc_draws = 64;
-    sg.max_points = 64;
+    sg.max_points = Some(64);
     let mut out = Vec::new();
     run_suggest(&sg, &mut out).unwrap();
     let top = lines(&out);
@@ -204,14 +204,20 @@ fn throwing_files_round_trip_every_command() {
     // The same with the VI posterior.
     let mut sg_vi = sg.clone();
     sg_vi.posterior = vi_path.clone();
-    sg_vi.samples = 16;
-    assert_eq!(suggest(&sg_vi).unwrap().len(), 40);
+    sg_vi.samples = Some(16);
     let suggest_refused = |args: &SuggestArgs| match suggest(args) {
         Err(ByodError::Usage { option, .. }) => option,
         other => panic!("expected a usage error, got {other:?}"),
     };
+    // Each point option applies to one kind of posterior; the other is refused, not ignored.
+    assert_eq!(suggest_refused(&sg_vi), "max-points");
+    sg_vi.max_points = None;
+    assert_eq!(suggest(&sg_vi).unwrap().len(), 40);
+    let mut both = sg.clone();
+    both.samples = Some(16);
+    assert_eq!(suggest_refused(&both), "samples");
     let mut huge = sg_vi.clone();
-    huge.samples = limits::POSTERIOR_DRAWS + 1;
+    huge.samples = Some(limits::POSTERIOR_DRAWS + 1);
     assert_eq!(suggest_refused(&huge), "samples");
     let mut huge = sg.clone();
     huge.mc_draws = limits::MC_DRAWS + 1;
@@ -320,7 +326,7 @@ fn stacking_files_round_trip_every_command() {
 
     let mut sg = SuggestArgs::new(&model_path, &post, dir.join("candidates.jsonl"));
     sg.k = 3;
-    sg.max_points = 32;
+    sg.max_points = Some(32);
     let mut out = Vec::new();
     run_suggest(&sg, &mut out).unwrap();
     let top = lines(&out);

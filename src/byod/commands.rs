@@ -761,12 +761,13 @@ pub struct SuggestArgs {
     /// How many of the best candidates to print.
     #[arg(long, default_value_t = 10)]
     pub k: usize,
-    /// Latent draws representing a VI posterior.
-    #[arg(long, default_value_t = 64)]
-    pub samples: usize,
-    /// Most particles of an SMC posterior used (systematic resampling beyond that).
-    #[arg(long, default_value_t = 256)]
-    pub max_points: usize,
+    /// Latent draws representing a VI posterior [default: 64]; refused for an SMC posterior.
+    #[arg(long)]
+    pub samples: Option<usize>,
+    /// Most particles of an SMC posterior used (systematic resampling beyond that) [default:
+    /// 256]; refused for a VI posterior.
+    #[arg(long)]
+    pub max_points: Option<usize>,
     /// Monte Carlo draws per information-gain estimate (Gaussian outcomes).
     #[arg(long, default_value_t = 256)]
     pub mc_draws: usize,
@@ -787,8 +788,8 @@ impl SuggestArgs {
             posterior: posterior.into(),
             candidates: candidates.into(),
             k: 10,
-            samples: 64,
-            max_points: 256,
+            samples: None,
+            max_points: None,
             mc_draws: 256,
             seed: 0,
         }
@@ -855,6 +856,30 @@ fn posterior_points(
     }
 }
 
+/// `suggest`'s `--samples` and `--max-points` with their defaults; each applies to one kind of
+/// posterior, so the other is refused rather than ignored.
+fn point_options(
+    posterior: &Posterior,
+    samples: Option<usize>,
+    max_points: Option<usize>,
+) -> Result<(usize, usize), ByodError> {
+    match (posterior, samples, max_points) {
+        (Posterior::Gaussian(_), _, Some(_)) => Err(ByodError::Usage {
+            option: "max-points",
+            reason: "applies to an SMC posterior; this one is a VI Gaussian, represented by \
+                     --samples draws"
+                .into(),
+        }),
+        (Posterior::Particles(_), Some(_), _) => Err(ByodError::Usage {
+            option: "samples",
+            reason: "applies to a VI posterior; this one is SMC particles, thinned to at most \
+                     --max-points"
+                .into(),
+        }),
+        _ => Ok((samples.unwrap_or(64), max_points.unwrap_or(256))),
+    }
+}
+
 /// Ranks the candidates of `args.candidates` by information gain about the posterior's object,
 /// best first (ties by file order); all of them, not only the top k.
 pub fn suggest(args: &SuggestArgs) -> Result<Vec<Suggestion>, ByodError> {
@@ -871,10 +896,11 @@ pub fn suggest(args: &SuggestArgs) -> Result<Vec<Suggestion>, ByodError> {
     let rows: Vec<&Row> = data.rows.iter().collect();
     check_all(&tm.model, &data.path, &rows, &ts, new_index + 1)?;
     let mc_draws = count("mc-draws", args.mc_draws, limits::MC_DRAWS)?;
+    let (samples, max_points) = point_options(&pf.posterior, args.samples, args.max_points)?;
     let latents = posterior_points(
         &pf.posterior,
-        args.samples,
-        args.max_points,
+        samples,
+        max_points,
         args.seed,
         &args.posterior,
     )?;
