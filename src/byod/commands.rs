@@ -856,6 +856,11 @@ fn posterior_points(
     }
 }
 
+/// Latent draws representing a VI posterior, by default (`suggest` and `predict`).
+const DEFAULT_SAMPLES: usize = 64;
+/// Most particles of an SMC posterior used, by default (`suggest` and `predict`).
+const DEFAULT_MAX_POINTS: usize = 256;
+
 /// `suggest`'s `--samples` and `--max-points` with their defaults; each applies to one kind of
 /// posterior, so the other is refused rather than ignored.
 fn point_options(
@@ -876,7 +881,10 @@ fn point_options(
                      --max-points"
                 .into(),
         }),
-        _ => Ok((samples.unwrap_or(64), max_points.unwrap_or(256))),
+        _ => Ok((
+            samples.unwrap_or(DEFAULT_SAMPLES),
+            max_points.unwrap_or(DEFAULT_MAX_POINTS),
+        )),
     }
 }
 
@@ -979,10 +987,10 @@ pub struct PredictArgs {
     pub data: PathBuf,
     /// Joint latent draws per transition (each training object from its q(z), a VI posterior
     /// from its Gaussian).
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = DEFAULT_SAMPLES)]
     pub samples: usize,
     /// Most particles of an SMC posterior used (systematic resampling beyond that).
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = DEFAULT_MAX_POINTS)]
     pub max_points: usize,
     /// Seed of the latent draws.
     #[arg(long, default_value_t = 0)]
@@ -996,8 +1004,8 @@ impl PredictArgs {
             model: model.into(),
             posterior: None,
             data: data.into(),
-            samples: 64,
-            max_points: 256,
+            samples: DEFAULT_SAMPLES,
+            max_points: DEFAULT_MAX_POINTS,
             seed: 0,
         }
     }
