@@ -616,7 +616,7 @@ impl Mlp {
                 // Output-major: output `j` of pair `t·n_z + p` at `j·n_t·n_z + t·n_z + p`.
                 for (j, values) in s.hidden.chunks_exact(n_c).take(o).enumerate() {
                     let start = j * n_t * n_z + t * n_z + run;
-                    convert(values, &mut out[start..start + n_c]);
+                    kernel::transpose_convert(1, n_c, values, n_c, &mut out[start..start + n_c]);
                 }
             }
         }
@@ -692,14 +692,6 @@ impl GridBlocks<'_> {
 fn add_terms<T: Real>(row: &mut [T], product: &[T], context: T, latent: &[T]) {
     for ((y, &x), &l) in row.iter_mut().zip(product).zip(latent) {
         *y = x + (context + l);
-    }
-}
-
-/// `dst[i] = src[i]` as `f64`.
-#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn convert<T: Real>(src: &[T], dst: &mut [f64]) {
-    for (d, &v) in dst.iter_mut().zip(src) {
-        *d = v.to_f64();
     }
 }
 
