@@ -335,14 +335,30 @@ pub(crate) fn transpose_convert<S: Real, T: Real>(
 /// rows.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
 fn few_rows<S: Real, T: Real, const R: usize>(cols: usize, src: &[S], lds: usize, dst: &mut [T]) {
-    let mut lines = [&src[..0]; R];
-    for (r, line) in lines.iter_mut().enumerate() {
-        *line = &src[r * lds..r * lds + cols];
-    }
+    let convert = |v: S| T::from_f64(v.to_f64());
+    let line = |r: usize| &src[r * lds..r * lds + cols];
     let (outs, _) = dst.as_chunks_mut::<R>();
-    for (c, out) in outs.iter_mut().enumerate().take(cols) {
-        for (o, line) in out.iter_mut().zip(&lines) {
-            *o = T::from_f64(line[c].to_f64());
+    // Zipped iterators rather than `line[c]`: with indices LLVM kept a bounds-checked scalar
+    // tail of a whole vector's worth of columns, which for the 64 columns of a grid run was
+    // half the loop.
+    match R {
+        1 => {
+            for (out, &a) in outs.iter_mut().zip(line(0)) {
+                out[0] = convert(a);
+            }
+        }
+        2 => {
+            for ((out, &a), &b) in outs.iter_mut().zip(line(0)).zip(line(1)) {
+                out[0] = convert(a);
+                out[1] = convert(b);
+            }
+        }
+        _ => {
+            for (r, line) in (0..R).map(|r| (r, line(r))) {
+                for (out, &v) in outs.iter_mut().zip(line) {
+                    out[r] = convert(v);
+                }
+            }
         }
     }
 }
