@@ -8,7 +8,7 @@
 use crate::distributions::{
     Bernoulli as BernoulliDist, bernoulli_logit_log_prob, normal_log_density,
 };
-use crate::scalar::{Dual64, Scalar, exp_vectorisable, sigmoid, sum_ln};
+use crate::scalar::{Dual64, Scalar, exp_vectorisable, exp_vectorisable_f32, sigmoid, sum_ln};
 use multiversion::multiversion;
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -183,6 +183,20 @@ pub trait Likelihood: Clone + Debug + Send + Sync {
             }
             *o = self.log_mean_likelihood(&pair, y);
         }
+    }
+    /// [`log_mean_likelihood_rows`](Likelihood::log_mean_likelihood_rows) over members'
+    /// outputs in `f32`, as a network whose forward passes run in `f32` gives them
+    /// ([`Network::forward_latent_grid_f32`](crate::network::Network::forward_latent_grid_f32)).
+    /// The default widens them to `f64` and calls the `f64` version; the Gaussian head computes
+    /// in `f32` (about half the vector work), to within ~1e-6 relative of the `f64` mixture of
+    /// the same outputs.
+    fn log_mean_likelihood_rows_f32(&self, members: &[&[f32]], ys: &[f64], out: &mut [f64]) {
+        let wide: Vec<Vec<f64>> = members
+            .iter()
+            .map(|m| m.iter().map(|&v| f64::from(v)).collect())
+            .collect();
+        let views: Vec<&[f64]> = wide.iter().map(Vec::as_slice).collect();
+        self.log_mean_likelihood_rows(&views, ys, out);
     }
     /// `Σ_r log p(ys[r] | outputs_r)` over `ys.len()` rows of outputs (row-major,
     /// `rows × n_outputs`), with row r's gradient w.r.t. its outputs written into the same
@@ -360,68 +374,137 @@ fn heteroscedastic_rows(min_scale: f64, outputs: &[f64], ys: &[f64], grads: &mut
     total
 }
 
-/// [`Gaussian::log_mean_likelihood_rows`]: per block of rows, one pass per member computes
-/// `q_m = −½((y − μ_m)/σ_m)²`, `1/σ_m` and the running maximum of `q`; a second adds
-/// `e^{q_m − max}/σ_m`. Both run over fixed-size blocks (the last padded with rows whose
-/// results are dropped), so that they vectorise without tails or bounds checks.
+/// The element types the vectorised mixture runs in: `f64`, and `f32` for the outputs of a
+/// network whose forward passes run in `f32` (whose outputs carry `f32`'s rounding already).
+trait MixtureFloat:
+    Copy
+    + PartialOrd
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+{
+    const ZERO: Self;
+    const ONE: Self;
+    const NEG_HALF: Self;
+    const NEG_INFINITY: Self;
+    fn from_f64(x: f64) -> Self;
+    fn to_f64(self) -> f64;
+    /// `e^x` in straight-line code that vectorises.
+    fn exp_v(self) -> Self;
+}
+
+impl MixtureFloat for f64 {
+    const ZERO: f64 = 0.0;
+    const ONE: f64 = 1.0;
+    const NEG_HALF: f64 = -0.5;
+    const NEG_INFINITY: f64 = f64::NEG_INFINITY;
+    fn from_f64(x: f64) -> f64 {
+        x
+    }
+    fn to_f64(self) -> f64 {
+        self
+    }
+    #[inline(always)]
+    fn exp_v(self) -> f64 {
+        exp_vectorisable(self)
+    }
+}
+
+impl MixtureFloat for f32 {
+    const ZERO: f32 = 0.0;
+    const ONE: f32 = 1.0;
+    const NEG_HALF: f32 = -0.5;
+    const NEG_INFINITY: f32 = f32::NEG_INFINITY;
+    fn from_f64(x: f64) -> f32 {
+        x as f32
+    }
+    fn to_f64(self) -> f64 {
+        f64::from(self)
+    }
+    #[inline(always)]
+    fn exp_v(self) -> f32 {
+        exp_vectorisable_f32(self)
+    }
+}
+
+/// [`Gaussian::log_mean_likelihood_rows`] in `T`: per block of rows, one pass per member
+/// computes `q_m = −½((y − μ_m)/σ_m)²`, `1/σ_m` and the running maximum of `q`; a second adds
+/// `e^{q_m − max}/σ_m`; the logarithm of each row's sum is taken in `f64`. Both passes run over
+/// fixed-size blocks (the last padded with rows whose results are dropped), so that they
+/// vectorise without tails or bounds checks.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn gaussian_mixture_rows(scale: GaussianScale, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
+fn gaussian_mixture_rows<T: MixtureFloat>(
+    scale: GaussianScale,
+    members: &[&[T]],
+    ys: &[f64],
+    out: &mut [f64],
+) {
     const B: usize = MIXTURE_BLOCK;
     let rows = ys.len();
     let log_norm = (members.len() as f64).ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
-    let mut q = vec![[0.0; B]; members.len()];
-    let mut inv_sigma = vec![[0.0; B]; members.len()];
+    let mut q = vec![[T::ZERO; B]; members.len()];
+    let mut inv_sigma = vec![[T::ZERO; B]; members.len()];
     // A block of rows of one output, zero past the rows given: whole blocks copy with fixed
     // indices, which vectorise.
-    let block_of = |values: &[f64]| -> [f64; B] {
-        <[f64; B]>::try_from(values).unwrap_or_else(|_| {
-            let mut block = [0.0; B];
+    let block_of = |values: &[T]| -> [T; B] {
+        <[T; B]>::try_from(values).unwrap_or_else(|_| {
+            let mut block = [T::ZERO; B];
             block[..values.len()].copy_from_slice(values);
             block
         })
     };
+    let (min_scale, fixed) = match scale {
+        GaussianScale::Heteroscedastic { min_scale } => (T::from_f64(min_scale), None),
+        GaussianScale::Fixed { sigma } => (T::ZERO, Some(T::from_f64(sigma))),
+    };
     for (block, (ys, out)) in ys.chunks(B).zip(out.chunks_mut(B)).enumerate() {
         let (start, len) = (block * B, ys.len());
-        let y = block_of(ys);
-        let mut shift = [f64::NEG_INFINITY; B];
+        let mut y = [T::ZERO; B];
+        for (y, &v) in y.iter_mut().zip(ys) {
+            *y = T::from_f64(v);
+        }
+        let mut shift = [T::NEG_INFINITY; B];
         for ((member, q_m), w_m) in members.iter().zip(&mut q).zip(&mut inv_sigma) {
             let mean = block_of(&member[start..start + len]);
-            let mut sigma = [1.0; B];
-            match scale {
-                GaussianScale::Heteroscedastic { min_scale } => {
+            let mut sigma = [T::ONE; B];
+            match fixed {
+                None => {
                     let log_scale = block_of(&member[rows + start..rows + start + len]);
                     for l in 0..B {
-                        sigma[l] = exp_vectorisable(log_scale[l]) + min_scale;
+                        sigma[l] = log_scale[l].exp_v() + min_scale;
                     }
                 }
-                GaussianScale::Fixed { sigma: fixed } => sigma = [fixed; B],
+                Some(fixed) => sigma = [fixed; B],
             }
             for l in 0..B {
                 // One division per term: u by the reciprocal.
-                let inv = 1.0 / sigma[l];
+                let inv = T::ONE / sigma[l];
                 let u = (y[l] - mean[l]) * inv;
-                q_m[l] = -0.5 * u * u;
+                q_m[l] = T::NEG_HALF * u * u;
                 w_m[l] = inv;
                 shift[l] = if q_m[l] > shift[l] { q_m[l] } else { shift[l] };
             }
         }
-        let mut sum = [0.0; B];
+        let mut sum = [T::ZERO; B];
         for (q_m, w_m) in q.iter().zip(&inv_sigma) {
             for l in 0..B {
                 // A zero-density member adds nothing (and −∞ − −∞ would be NaN).
-                let term = w_m[l] * exp_vectorisable(q_m[l] - shift[l]);
-                sum[l] += if q_m[l] == f64::NEG_INFINITY {
-                    0.0
-                } else {
-                    term
-                };
+                let term = w_m[l] * (q_m[l] - shift[l]).exp_v();
+                sum[l] = sum[l]
+                    + if q_m[l] == T::NEG_INFINITY {
+                        T::ZERO
+                    } else {
+                        term
+                    };
             }
         }
         for (l, out) in out.iter_mut().enumerate().take(len) {
-            *out = if shift[l] == f64::NEG_INFINITY && !sum[l].is_nan() {
+            let (shift, sum) = (shift[l].to_f64(), sum[l].to_f64());
+            *out = if shift == f64::NEG_INFINITY && !sum.is_nan() {
                 f64::NEG_INFINITY
             } else {
-                shift[l] + sum[l].ln() - log_norm
+                shift + sum.ln() - log_norm
             };
         }
     }
@@ -513,6 +596,11 @@ impl Likelihood for Gaussian {
     /// The same mixture as [`log_mean_likelihood`](Likelihood::log_mean_likelihood), shifted by
     /// each row's largest `q_m` (rather than a running one), with a vectorisable exponential.
     fn log_mean_likelihood_rows(&self, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
+        gaussian_mixture_rows(self.scale, members, ys, out);
+    }
+    /// The same mixture in `f32` (its exponentials within 1 ulp of `f32`'s correctly rounded
+    /// ones), with each row's logarithm in `f64`.
+    fn log_mean_likelihood_rows_f32(&self, members: &[&[f32]], ys: &[f64], out: &mut [f64]) {
         gaussian_mixture_rows(self.scale, members, ys, out);
     }
     /// Blocks of rows in straight-line code: `e^s` by a polynomial exponential that vectorises
@@ -644,6 +732,9 @@ impl Likelihood for Outcome {
     fn log_mean_likelihood_rows(&self, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
         dispatch!(self, l => l.log_mean_likelihood_rows(members, ys, out))
     }
+    fn log_mean_likelihood_rows_f32(&self, members: &[&[f32]], ys: &[f64], out: &mut [f64]) {
+        dispatch!(self, l => l.log_mean_likelihood_rows_f32(members, ys, out))
+    }
     fn log_likelihood_and_grad_rows(&self, outputs: &[f64], ys: &[f64], grads: &mut [f64]) -> f64 {
         dispatch!(self, l => l.log_likelihood_and_grad_rows(outputs, ys, grads))
     }
@@ -751,6 +842,57 @@ mod tests {
                     "{head:?} row {r}: {} vs {want}",
                     got[r]
                 );
+            }
+        }
+    }
+
+    /// The mixture over `f32` outputs equals the `f64` mixture of the same (widened) outputs:
+    /// exactly for the heads that widen them (the default), and within `f32`'s rounding for the
+    /// Gaussian head, which computes in `f32`; the zero-density, all-zero and NaN rows as in
+    /// `f64`.
+    #[test]
+    fn log_mean_likelihood_rows_f32_equals_the_f64_mixture() {
+        for head in every_head() {
+            let k = head.n_outputs();
+            let rows = 150;
+            // Output-major values on an f32 grid (so that both versions see the same inputs),
+            // residuals up to a few scales.
+            let mut members: Vec<Vec<f32>> = (0..4)
+                .map(|m| {
+                    (0..rows * k)
+                        .map(|i| (((i + 31 * m) * 7919) % 23) as f32 * 0.3 - 3.0)
+                        .collect()
+                })
+                .collect();
+            members[1][5] = f32::INFINITY;
+            for member in &mut members {
+                member[9] = f32::INFINITY;
+            }
+            members[2][17] = f32::NAN;
+            let ys: Vec<f64> = (0..rows).map(|r| (r % 2) as f64).collect();
+            let wide: Vec<Vec<f64>> = members
+                .iter()
+                .map(|m| m.iter().map(|&v| f64::from(v)).collect())
+                .collect();
+            let (narrow, wide): (Vec<&[f32]>, Vec<&[f64]>) = (
+                members.iter().map(Vec::as_slice).collect(),
+                wide.iter().map(Vec::as_slice).collect(),
+            );
+            let (mut got, mut want) = (vec![0.0; rows], vec![0.0; rows]);
+            head.log_mean_likelihood_rows_f32(&narrow, &ys, &mut got);
+            head.log_mean_likelihood_rows(&wide, &ys, &mut want);
+            let in_f32 = matches!(head, Outcome::Gaussian(_));
+            for (r, (&g, &w)) in got.iter().zip(&want).enumerate() {
+                // In f32: y rounded to f32 (3e-8 relative), then ~10 roundings of 6e-8 in q,
+                // 1/σ and the two 1-ulp exponentials, on log-densities of magnitude ≲ 100.
+                let tol = if in_f32 { 2e-6 * w.abs().max(1.0) } else { 0.0 };
+                assert!(
+                    (g - w).abs() <= tol || g == w || (g.is_nan() && w.is_nan()),
+                    "{head:?} row {r}: {g} vs {w}"
+                );
+            }
+            if in_f32 {
+                assert!(want[5].is_finite() && want[9] == f64::NEG_INFINITY && want[17].is_nan());
             }
         }
     }

@@ -168,9 +168,41 @@ pub(crate) fn exp_vectorisable(x: f64) -> f64 {
     p * pow2(k1) * pow2(k - k1)
 }
 
+/// [`exp_vectorisable`] for `f32`: the same reduction with `ln 2` split for `f32`, a degree-7
+/// Taylor polynomial (truncation error < 6e-9 relative on |r| ≤ ln 2 / 2) and `2^k` in two
+/// exact halves. Within 1 ulp of the correctly rounded `e^x` over the whole finite range (the
+/// test sweeps it against `f64`'s); NaN gives NaN, ±∞ give ∞ and 0.
+#[inline(always)]
+pub(crate) fn exp_vectorisable_f32(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // Beyond these e^x is ∞ or 0 in f32; clamping keeps k in range (NaN passes through).
+    let x = x.clamp(-104.0, 89.0);
+    let k = (x * std::f32::consts::LOG2_E).round_ties_even();
+    let r = (-k).mul_add(LN2_LO, (-k).mul_add(LN2_HI, x));
+    // 1/n! for n = 7 down to 2.
+    const C: [f32; 6] = [
+        1.984_127e-4,
+        1.388_888_9e-3,
+        8.333_334e-3,
+        4.166_666_8e-2,
+        1.666_666_7e-1,
+        0.5,
+    ];
+    let mut p = C[0];
+    for &c in &C[1..] {
+        p = p.mul_add(r, c);
+    }
+    let p = p.mul_add(r, 1.0).mul_add(r, 1.0);
+    // 2^e for an integral e in [−126, 127], as for `f64`: the low bits of 2^23 + e + 127.
+    let pow2 = |e: f32| f32::from_bits((e + (127.0 + 8_388_608.0)).to_bits() << 23);
+    let k1 = (k * 0.5).floor();
+    p * pow2(k1) * pow2(k - k1)
+}
+
 #[cfg(test)]
 mod vectorisable_tests {
-    use super::{exp_vectorisable, sum_ln};
+    use super::{exp_vectorisable, exp_vectorisable_f32, sum_ln};
 
     /// Within 1 ulp of libm's `exp` across the whole finite range, with the special values
     /// right.
@@ -204,6 +236,36 @@ mod vectorisable_tests {
         assert_eq!(exp_vectorisable(710.0), f64::INFINITY);
         assert!(exp_vectorisable(f64::NAN).is_nan());
         assert_eq!(exp_vectorisable(0.0), 1.0);
+    }
+
+    /// Within 1 ulp of the correctly rounded `e^x` (`f64`'s, rounded) across the whole finite
+    /// `f32` range, with the special values right.
+    #[test]
+    fn exp_f32_matches_the_rounded_f64_exp() {
+        let mut worst = 0.0f64;
+        let n = 400_000;
+        for i in 0..=n {
+            let x = (-104.0 + 193.0 * i as f64 / n as f64) as f32;
+            let (got, want) = (exp_vectorisable_f32(x), (x as f64).exp() as f32);
+            if want == 0.0 || want.is_infinite() {
+                // At the edges one side of the rounding may still be the smallest subnormal
+                // or the largest finite value.
+                assert!(
+                    got == want || (got - want).abs() <= f32::from_bits(1) || got.is_infinite(),
+                    "{x}: {got} vs {want}"
+                );
+                continue;
+            }
+            let ulp = (f32::from_bits(want.to_bits() + 1) - want).max(f32::from_bits(1));
+            worst = worst.max(((got - want).abs() / ulp) as f64);
+        }
+        assert!(worst <= 1.0, "worst error {worst} ulp");
+        assert_eq!(exp_vectorisable_f32(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp_vectorisable_f32(-200.0), 0.0);
+        assert_eq!(exp_vectorisable_f32(f32::INFINITY), f32::INFINITY);
+        assert_eq!(exp_vectorisable_f32(89.0), f32::INFINITY);
+        assert!(exp_vectorisable_f32(f32::NAN).is_nan());
+        assert_eq!(exp_vectorisable_f32(0.0), 1.0);
     }
 
     /// The blocked sum of logarithms equals the plain one over wide exponent ranges and

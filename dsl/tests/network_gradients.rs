@@ -788,6 +788,17 @@ fn assert_grid_pass_is_the_batch(
             "{what} output {i}: {g} vs {w}"
         );
     }
+    // The f32 outputs are the same pass's: unwidened in f32 (so widening them gives the f64
+    // outputs exactly), rounded in f64.
+    assert_eq!(net.grid_precision(), precision);
+    let mut narrow = Vec::new();
+    net.forward_latent_grid_f32(p, grid, &mut narrow);
+    let rounded: Vec<f32> = got.iter().map(|&v| v as f32).collect();
+    assert_eq!(narrow, rounded, "{what}: f32 outputs");
+    if precision == Precision::F32 {
+        let widened: Vec<f64> = narrow.iter().map(|&v| f64::from(v)).collect();
+        assert_eq!(widened, got, "{what}: f32 outputs widened");
+    }
 }
 
 /// The latent-grid pass — each layer's context and latent terms computed once — gives the
@@ -918,6 +929,10 @@ fn latent_grid_default_is_the_full_batch() {
     net.forward_batch(&p, &grid.to_batch(), &mut want);
     net.forward_latent_grid(&p, &grid, &mut got);
     assert_eq!(got, output_major(&want, net.io().outputs));
+    assert_eq!(net.grid_precision(), Precision::F64);
+    let mut narrow = Vec::new();
+    net.forward_latent_grid_f32(&p, &grid, &mut narrow);
+    assert_eq!(narrow, got.iter().map(|&v| v as f32).collect::<Vec<_>>());
 }
 
 /// A batch's outputs (`rows × outputs`) output-major (`outputs × rows`), as the grid pass

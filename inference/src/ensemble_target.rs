@@ -8,7 +8,7 @@
 
 use crate::target::LatentTarget;
 use ofm_dsl::model::{DataError, Model, Transition};
-use ofm_dsl::network::{Batch, BatchGrads, LatentGrid, Network, Sample};
+use ofm_dsl::network::{Batch, BatchGrads, LatentGrid, Network, Precision, Sample};
 use ofm_dsl::outcome::Likelihood;
 use ofm_dsl::scalar::{Scalar, log_sum_exp, log_sum_exp_generic};
 use std::cell::Cell;
@@ -18,6 +18,8 @@ use std::ops::Range;
 #[derive(Debug, Default)]
 struct GridScratch {
     member_outputs: Vec<Vec<f64>>,
+    /// The members' outputs of a network whose grid pass runs in `f32`.
+    member_outputs_f32: Vec<Vec<f32>>,
     ys: Vec<f64>,
     by_row: Vec<f64>,
 }
@@ -199,22 +201,34 @@ impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
         // This thread's buffers, reused across calls: the outputs of a member over the grid
         // run to megabytes, and fresh ones would be zeroed and page-faulted every time.
         let mut s = GRID_SCRATCH.take();
-        s.member_outputs.resize_with(m, Vec::new);
-        // Each member's outputs over the grid, then the ensemble mixture at every pair.
-        for (k, outputs) in s.member_outputs.iter_mut().enumerate() {
-            net.forward_latent_grid(self.model.member_params(k), &grid, outputs);
-        }
         // Grid row t·n_p + p is observation t with particle p.
         s.ys.clear();
         s.ys.extend((0..n_t * n_p).map(|r| self.obs[range.start + r / n_p].y));
         s.by_row.resize(n_t * n_p, 0.0);
-        {
-            let members: Vec<&[f64]> = s.member_outputs[..m].iter().map(Vec::as_slice).collect();
-            self.model.outcome().log_mean_likelihood_rows(
-                &members,
-                &s.ys,
-                &mut s.by_row[..n_t * n_p],
-            );
+        // Each member's outputs over the grid, then the ensemble mixture at every pair; in
+        // `f32` when the pass runs in `f32`, whose outputs widening would not make more exact.
+        let (outcome, rows) = (self.model.outcome(), &mut s.by_row[..n_t * n_p]);
+        match net.grid_precision() {
+            Precision::F32 => {
+                s.member_outputs_f32.resize_with(m, Vec::new);
+                for (k, outputs) in s.member_outputs_f32.iter_mut().enumerate() {
+                    net.forward_latent_grid_f32(self.model.member_params(k), &grid, outputs);
+                }
+                let members: Vec<&[f32]> = s.member_outputs_f32[..m]
+                    .iter()
+                    .map(Vec::as_slice)
+                    .collect();
+                outcome.log_mean_likelihood_rows_f32(&members, &s.ys, rows);
+            }
+            Precision::F64 => {
+                s.member_outputs.resize_with(m, Vec::new);
+                for (k, outputs) in s.member_outputs.iter_mut().enumerate() {
+                    net.forward_latent_grid(self.model.member_params(k), &grid, outputs);
+                }
+                let members: Vec<&[f64]> =
+                    s.member_outputs[..m].iter().map(Vec::as_slice).collect();
+                outcome.log_mean_likelihood_rows(&members, &s.ys, rows);
+            }
         }
         // Summed over observations in order, per particle.
         for (p, o) in out.iter_mut().enumerate() {

@@ -2,7 +2,9 @@
 
 use super::graph::GraphNet;
 use super::mlp::Mlp;
-use super::{Batch, BatchGrads, BindError, IoDims, LatentGrid, Network, ParamLayout, Sample};
+use super::{
+    Batch, BatchGrads, BindError, IoDims, LatentGrid, Network, ParamLayout, Precision, Sample,
+};
 use crate::scalar::Scalar;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -96,6 +98,20 @@ impl Network for Architecture {
         match self {
             Architecture::Mlp(n) => n.forward_latent_grid(params, grid, out),
             Architecture::Graph(n) => n.forward_latent_grid(params, grid, out),
+        }
+    }
+
+    fn grid_precision(&self) -> Precision {
+        match self {
+            Architecture::Mlp(n) => n.grid_precision(),
+            Architecture::Graph(n) => n.grid_precision(),
+        }
+    }
+
+    fn forward_latent_grid_f32(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f32>) {
+        match self {
+            Architecture::Mlp(n) => n.forward_latent_grid_f32(params, grid, out),
+            Architecture::Graph(n) => n.forward_latent_grid_f32(params, grid, out),
         }
     }
 

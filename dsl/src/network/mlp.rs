@@ -306,12 +306,12 @@ impl Mlp {
     /// `z_p`). Only the first is per pair, so the first layer needs no per-pair product at all
     /// and later layers multiply the hidden width only. The context terms are computed once per
     /// call, the latent terms and the per-pair part once per run of [`LATENT_CHUNK`] latents.
-    fn grid_pass<T: Real>(
+    fn grid_pass<T: Real, O: Real>(
         &self,
         params: &[T],
         grid: &LatentGrid<'_>,
         s: &mut GridScratch<T>,
-        out: &mut [f64],
+        out: &mut [O],
     ) {
         let io = self.io();
         let (k, extra, in0) = self.shape();
@@ -824,24 +824,17 @@ impl Network for Mlp {
     /// nearby latents costs less per pair. Values agree with
     /// [`forward_batch`](Network::forward_batch) up to the rounding of the reordered sums.
     fn forward_latent_grid(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f64>) {
-        with_scratch(|s| {
-            let o = self.io().outputs;
-            let n = grid.len();
-            // The pass writes every pair, so only growth needs filling (the SMC's calls reuse
-            // one buffer per member at one size).
-            out.truncate(n * o);
-            out.resize(n * o, 0.0);
-            if n == 0 {
-                return;
-            }
-            match self.forward_precision {
-                Precision::F64 => self.grid_pass(params, grid, &mut s.grid, out),
-                Precision::F32 => {
-                    kernel::round_to_f32(params, &mut s.params32);
-                    self.grid_pass(&s.params32, grid, &mut s.grid32, out);
-                }
-            }
-        });
+        self.latent_grid_into(params, grid, out);
+    }
+
+    /// The forward precision.
+    fn grid_precision(&self) -> Precision {
+        self.forward_precision
+    }
+
+    /// In `f32` the pass's own outputs, unwidened; in `f64` rounded.
+    fn forward_latent_grid_f32(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f32>) {
+        self.latent_grid_into(params, grid, out);
     }
 
     /// Adjoint pass: one matrix product per layer and direction over the whole batch, in
@@ -879,6 +872,28 @@ impl Network for Mlp {
 }
 
 impl Mlp {
+    /// [`Network::forward_latent_grid`] with the outputs in `O`.
+    fn latent_grid_into<O: Real>(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<O>) {
+        with_scratch(|s| {
+            let o = self.io().outputs;
+            let n = grid.len();
+            // The pass writes every pair, so only growth needs filling (the SMC's calls reuse
+            // one buffer per member at one size).
+            out.truncate(n * o);
+            out.resize(n * o, O::ZERO);
+            if n == 0 {
+                return;
+            }
+            match self.forward_precision {
+                Precision::F64 => self.grid_pass(params, grid, &mut s.grid, out),
+                Precision::F32 => {
+                    kernel::round_to_f32(params, &mut s.params32);
+                    self.grid_pass(&s.params32, grid, &mut s.grid32, out);
+                }
+            }
+        });
+    }
+
     /// [`Network::vjp_batch`] in `T`: adds dL/dθ into `dparams` and writes the input
     /// cotangents into `grads` (its `params` field is left alone).
     fn adjoint<T: Real, F>(

@@ -436,6 +436,26 @@ pub trait Network: Clone + Debug + Send + Sync {
         out.extend((0..outputs).flat_map(|j| by_pair.iter().skip(j).step_by(outputs.max(1))));
     }
 
+    /// The precision of the network's forward-only passes: a caller that reads
+    /// [`forward_latent_grid_f32`](Network::forward_latent_grid_f32) when it is `F32` loses
+    /// nothing the pass had not already rounded away. `F64` unless the network says otherwise.
+    fn grid_precision(&self) -> Precision {
+        Precision::F64
+    }
+
+    /// [`forward_latent_grid`](Network::forward_latent_grid) with the outputs in `f32`, in the
+    /// same layout. A network whose forward passes run in `f32` (see
+    /// [`grid_precision`](Network::grid_precision)) writes them without widening, so that a
+    /// likelihood can read them in `f32`
+    /// ([`Likelihood::log_mean_likelihood_rows_f32`](crate::outcome::Likelihood::log_mean_likelihood_rows_f32));
+    /// the default rounds the `f64` pass's outputs.
+    fn forward_latent_grid_f32(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f32>) {
+        let mut wide = Vec::new();
+        self.forward_latent_grid(params, grid, &mut wide);
+        out.clear();
+        out.extend(wide.iter().map(|&v| v as f32));
+    }
+
     /// Reverse pass. Computes the batch's outputs, asks `cotangent(outputs, d_outputs)` for
     /// dL/d(outputs) (`d_outputs` arrives zeroed, same layout as `outputs`), then *adds*
     /// dL/dθ into `grads.params` and *writes* dL/d(inputs) into the other fields of `grads`
