@@ -190,9 +190,12 @@ impl<T: Real> FoldedSecondLayer<T> {
             .blocks
             .get(block)
             .filter(|b| b.state == BlockState::Ready)?;
-        // Branch-free: which class a row falls in is as good as random.
-        self.mixed.resize(m0, 0);
-        self.on.resize(m0, 0);
+        // Branch-free: which class a row falls in is as good as random. The lists keep their
+        // length (every slot written before it is counted), so that no call refills them.
+        if self.mixed.len() < m0 {
+            self.mixed.resize(m0, 0);
+            self.on.resize(m0, 0);
+        }
         let (mut n_mixed, mut n_on) = (0, 0);
         for (j, &(lo, hi)) in weights.range.iter().enumerate() {
             let c = context[j];
@@ -204,26 +207,25 @@ impl<T: Real> FoldedSecondLayer<T> {
             n_mixed += usize::from(some && !all);
             n_on += usize::from(some && all);
         }
-        self.mixed.truncate(n_mixed);
-        self.on.truncate(n_on);
-        let k = d + self.mixed.len();
+        let (on, mixed) = (&self.on[..n_on], &self.mixed[..n_mixed]);
+        let k = d + mixed.len();
         if k >= m0 {
             return None;
         }
         // Every element is written below.
         self.weights.resize_for_overwrite(k * m1);
-        self.bias.clear();
-        self.bias.extend_from_slice(&second_context[..m1]);
+        self.bias.resize(m1, T::ZERO);
+        copy_run(&mut self.bias, &second_context[..m1]);
         fold_weights(
             (&self.columns, m1),
             weights,
             d,
-            (&self.on, &self.mixed),
+            (on, mixed),
             context,
             (&mut self.weights, &mut self.bias),
         );
         let rows = self.inputs[d * self.stride..].chunks_exact_mut(self.stride);
-        for (row, &j) in rows.zip(&self.mixed) {
+        for (row, &j) in rows.zip(mixed) {
             relu_row(
                 context[j],
                 &latent_terms[j * n_z..(j + 1) * n_z],
@@ -331,13 +333,29 @@ fn fold_weights<T: Real>(
 ) {
     let column = |j: usize| &columns[j * m1..(j + 1) * m1];
     for (c, folded) in weights[..d * m1].chunks_exact_mut(m1).enumerate() {
-        folded.copy_from_slice(&block.second[c * m1..(c + 1) * m1]);
+        copy_run(folded, &block.second[c * m1..(c + 1) * m1]);
         add_columns(columns, m1, on, |j| block.first[j * d + c], folded);
     }
     for (folded, &j) in weights[d * m1..].chunks_exact_mut(m1).zip(mixed) {
-        folded.copy_from_slice(column(j));
+        copy_run(folded, column(j));
     }
     add_columns(columns, m1, on, |j| context[j], &mut bias[..m1]);
+}
+
+/// `dst ← src` (equal lengths: a column of the second layer, a few dozen values) as fixed-size
+/// blocks, which compile to vector moves in place of the call to `memcpy` that
+/// `copy_from_slice` makes (profiles of the SMC update showed the calls at 2–3 %).
+#[inline(always)]
+fn copy_run<T: Copy>(dst: &mut [T], src: &[T]) {
+    const BLOCK: usize = 16;
+    let (blocks, tail) = dst.as_chunks_mut::<BLOCK>();
+    let (from, from_tail) = src.as_chunks::<BLOCK>();
+    for (d, s) in blocks.iter_mut().zip(from) {
+        *d = *s;
+    }
+    for (d, s) in tail.iter_mut().zip(from_tail) {
+        *d = *s;
+    }
 }
 
 /// `target += Σ_{j ∈ rows} scale(j) · column j` (columns `m₁` long), a block of the target
