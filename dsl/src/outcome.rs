@@ -8,7 +8,9 @@
 use crate::distributions::{
     Bernoulli as BernoulliDist, bernoulli_logit_log_prob, normal_log_density,
 };
-use crate::scalar::{Dual64, Scalar, exp_vectorisable, exp_vectorisable_f32, sigmoid, sum_ln};
+use crate::scalar::{
+    Dual64, Scalar, exp_vectorisable, exp_vectorisable_f32, ln_vectorisable_f32, sigmoid, sum_ln,
+};
 use multiversion::multiversion;
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -392,6 +394,8 @@ trait MixtureFloat:
     fn to_f64(self) -> f64;
     /// `e^x` in straight-line code that vectorises.
     fn exp_v(self) -> Self;
+    /// `ln x`, widened to `f64`: libm's in `f64`, vectorised in `f32`.
+    fn ln_f64(self) -> f64;
 }
 
 impl MixtureFloat for f64 {
@@ -408,6 +412,9 @@ impl MixtureFloat for f64 {
     #[inline(always)]
     fn exp_v(self) -> f64 {
         exp_vectorisable(self)
+    }
+    fn ln_f64(self) -> f64 {
+        self.ln()
     }
 }
 
@@ -426,11 +433,15 @@ impl MixtureFloat for f32 {
     fn exp_v(self) -> f32 {
         exp_vectorisable_f32(self)
     }
+    #[inline(always)]
+    fn ln_f64(self) -> f64 {
+        f64::from(ln_vectorisable_f32(self))
+    }
 }
 
 /// [`Gaussian::log_mean_likelihood_rows`] in `T`: per block of rows, one pass per member
 /// computes `q_m = −½((y − μ_m)/σ_m)²`, `1/σ_m` and the running maximum of `q`; a second adds
-/// `e^{q_m − max}/σ_m`; the logarithm of each row's sum is taken in `f64`. Both passes run over
+/// `e^{q_m − max}/σ_m`; then each row's logarithm (in `T`, widened). All run over
 /// fixed-size blocks (the last padded with rows whose results are dropped), so that they
 /// vectorise without tails or bounds checks.
 #[multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
@@ -499,12 +510,16 @@ fn gaussian_mixture_rows<T: MixtureFloat>(
                     };
             }
         }
+        let mut ln_sum = [0.0; B];
+        for l in 0..B {
+            ln_sum[l] = sum[l].ln_f64();
+        }
         for (l, out) in out.iter_mut().enumerate().take(len) {
-            let (shift, sum) = (shift[l].to_f64(), sum[l].to_f64());
-            *out = if shift == f64::NEG_INFINITY && !sum.is_nan() {
+            let shift = shift[l].to_f64();
+            *out = if shift == f64::NEG_INFINITY && !ln_sum[l].is_nan() {
                 f64::NEG_INFINITY
             } else {
-                shift + sum.ln() - log_norm
+                shift + ln_sum[l] - log_norm
             };
         }
     }
@@ -598,8 +613,8 @@ impl Likelihood for Gaussian {
     fn log_mean_likelihood_rows(&self, members: &[&[f64]], ys: &[f64], out: &mut [f64]) {
         gaussian_mixture_rows(self.scale, members, ys, out);
     }
-    /// The same mixture in `f32` (its exponentials within 1 ulp of `f32`'s correctly rounded
-    /// ones), with each row's logarithm in `f64`.
+    /// The same mixture in `f32`, its exponentials and logarithms within 1 ulp of `f32`'s
+    /// correctly rounded ones.
     fn log_mean_likelihood_rows_f32(&self, members: &[&[f32]], ys: &[f64], out: &mut [f64]) {
         gaussian_mixture_rows(self.scale, members, ys, out);
     }

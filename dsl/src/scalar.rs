@@ -200,9 +200,55 @@ pub(crate) fn exp_vectorisable_f32(x: f32) -> f32 {
     p * pow2(k1) * pow2(k - k1)
 }
 
+/// `ln x` for `f32` in straight-line code that LLVM vectorises (libm's `logf` is an opaque
+/// call): `x = m·2^e` with `m ∈ [√½, √2)`, `ln m = 2 atanh(s)` for `s = (m − 1)/(m + 1)`,
+/// `|s| ≤ 0.172`, by its odd series to `s⁹` (truncation error < 1e-9 relative), and `e ln 2` in
+/// two parts. Within 1 ulp of the correctly rounded logarithm over the positive `f32`s,
+/// subnormals included (the test sweeps them against `f64`'s); 0 gives −∞, +∞ gives ∞, and a
+/// negative number or NaN gives NaN.
+#[inline(always)]
+pub(crate) fn ln_vectorisable_f32(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const MANTISSA: u32 = (1 << 23) - 1;
+    // Subnormals scaled into the normal range first (selected, so that the loop stays
+    // branch-free).
+    let subnormal = x < f32::MIN_POSITIVE;
+    let (scaled, offset) = if subnormal {
+        (x * 16_777_216.0, -24.0)
+    } else {
+        (x, 0.0)
+    };
+    let bits = scaled.to_bits();
+    let mut e = ((bits >> 23) & 0xff) as f32 - 127.0 + offset;
+    let mut m = f32::from_bits((bits & MANTISSA) | 0x3f80_0000);
+    if m > std::f32::consts::SQRT_2 {
+        m *= 0.5;
+        e += 1.0;
+    }
+    let s = (m - 1.0) / (m + 1.0);
+    let s2 = s * s;
+    // 2/n for n = 9 down to 3.
+    let p = (2.0f32 / 9.0)
+        .mul_add(s2, 2.0 / 7.0)
+        .mul_add(s2, 2.0 / 5.0)
+        .mul_add(s2, 2.0 / 3.0);
+    let ln_m = (p * s2).mul_add(s, 2.0 * s);
+    let finite = e.mul_add(LN2_HI, e.mul_add(LN2_LO, ln_m));
+    if x > 0.0 && x < f32::INFINITY {
+        finite
+    } else if x == 0.0 {
+        f32::NEG_INFINITY
+    } else if x == f32::INFINITY {
+        x
+    } else {
+        f32::NAN
+    }
+}
+
 #[cfg(test)]
 mod vectorisable_tests {
-    use super::{exp_vectorisable, exp_vectorisable_f32, sum_ln};
+    use super::{exp_vectorisable, exp_vectorisable_f32, ln_vectorisable_f32, sum_ln};
 
     /// Within 1 ulp of libm's `exp` across the whole finite range, with the special values
     /// right.
@@ -266,6 +312,32 @@ mod vectorisable_tests {
         assert_eq!(exp_vectorisable_f32(89.0), f32::INFINITY);
         assert!(exp_vectorisable_f32(f32::NAN).is_nan());
         assert_eq!(exp_vectorisable_f32(0.0), 1.0);
+    }
+
+    /// Within 1 ulp of the correctly rounded logarithm (`f64`'s, rounded) over every binade of
+    /// the positive `f32`s, subnormals included, with the special values right.
+    #[test]
+    fn ln_f32_matches_the_rounded_f64_ln() {
+        let mut worst = 0.0f64;
+        // 4096 points in each of the 277 binades from the smallest subnormal to the largest.
+        for e in -149..128 {
+            for i in 0..4096 {
+                let x = (2f64.powi(e) * (1.0 + i as f64 / 4096.0)) as f32;
+                if x == 0.0 || x.is_infinite() {
+                    continue;
+                }
+                let (got, want) = (ln_vectorisable_f32(x), (x as f64).ln() as f32);
+                let ulp = f32::from_bits(want.abs().to_bits() + 1) - want.abs();
+                worst = worst.max(((got - want).abs() / ulp) as f64);
+            }
+        }
+        assert!(worst <= 1.0, "worst error {worst} ulp");
+        assert_eq!(ln_vectorisable_f32(1.0), 0.0);
+        assert_eq!(ln_vectorisable_f32(0.0), f32::NEG_INFINITY);
+        assert_eq!(ln_vectorisable_f32(f32::INFINITY), f32::INFINITY);
+        assert!(ln_vectorisable_f32(-1.0).is_nan());
+        assert!(ln_vectorisable_f32(f32::NAN).is_nan());
+        assert!(ln_vectorisable_f32(f32::NEG_INFINITY).is_nan());
     }
 
     /// The blocked sum of logarithms equals the plain one over wide exponent ranges and
