@@ -197,13 +197,14 @@ impl<T: Real> FoldedSecondLayer<T> {
             self.on.resize(m0, 0);
         }
         let (mut n_mixed, mut n_on) = (0, 0);
-        for (j, &(lo, hi)) in weights.range.iter().enumerate() {
-            let c = context[j];
+        // Local slices: through `self` every store to a list would reload both lists' pointers.
+        let (mixed, on) = (&mut self.mixed[..m0], &mut self.on[..m0]);
+        for ((j, &(lo, hi)), &c) in weights.range.iter().enumerate().zip(context) {
             // Zero for the whole chunk where the greatest pre-activation is not positive
             // (NaN included, as ReLU treats it).
             let (some, all) = (c + hi > T::ZERO, c + lo > T::ZERO);
-            self.mixed[n_mixed] = j;
-            self.on[n_on] = j;
+            mixed[n_mixed] = j;
+            on[n_on] = j;
             n_mixed += usize::from(some && !all);
             n_on += usize::from(some && all);
         }
