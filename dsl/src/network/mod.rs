@@ -512,7 +512,9 @@ pub enum Precision {
     #[default]
     F64,
     /// In `f32` — about twice the multiply–add rate — with inputs and parameters rounded to
-    /// `f32` (relative error ~1e-7 per value); outputs and gradients are returned as `f64`.
+    /// `f32` (relative error ~1e-7 per value); outputs and gradients are returned as `f64`,
+    /// except a grid pass's outputs asked for in `f32`
+    /// ([`Network::forward_latent_grid_f32`]), which the SMC target's mixture reads unwidened.
     F32,
 }
 
