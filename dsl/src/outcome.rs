@@ -190,8 +190,8 @@ pub trait Likelihood: Clone + Debug + Send + Sync {
     /// outputs in `f32`, as a network whose forward passes run in `f32` gives them
     /// ([`Network::forward_latent_grid_f32`](crate::network::Network::forward_latent_grid_f32)).
     /// The default widens them to `f64` and calls the `f64` version; the Gaussian head computes
-    /// in `f32` (about half the vector work), to within ~1e-6 relative of the `f64` mixture of
-    /// the same outputs.
+    /// in `f32` (about half the vector work), to within 2e-6 relative of the `f64` mixture of
+    /// the same outputs (its test's tolerance; the error it sees is nearer 4e-8).
     fn log_mean_likelihood_rows_f32(&self, members: &[&[f32]], ys: &[f64], out: &mut [f64]) {
         let wide: Vec<Vec<f64>> = members
             .iter()
