@@ -191,7 +191,7 @@ pub trait Likelihood: Clone + Debug + Send + Sync {
     /// ([`Network::forward_latent_grid_f32`](crate::network::Network::forward_latent_grid_f32)).
     /// The default widens them to `f64` and calls the `f64` version; the Gaussian head computes
     /// in `f32` (about half the vector work), to within 2e-6 relative of the `f64` mixture of
-    /// the same outputs (its test's tolerance; the error it sees is nearer 4e-8).
+    /// the same outputs (its test's tolerance; the error it sees is nearer 3e-8).
     fn log_mean_likelihood_rows_f32(&self, members: &[&[f32]], ys: &[f64], out: &mut [f64]) {
         let wide: Vec<Vec<f64>> = members
             .iter()
@@ -810,36 +810,43 @@ mod tests {
         assert!(g.log_mean_likelihood(&[f64::NAN, 0.0], 0.0).is_nan());
     }
 
+    /// Four members' outputs (row-major, `rows × k`) over 150 rows, residuals up to a few
+    /// scales, with a zero-density member in row 5, an all-zero row 9 and a NaN in row 17; and
+    /// outcomes in {0, 1}.
+    fn mixture_case(k: usize) -> (Vec<Vec<f64>>, Vec<f64>) {
+        let rows = 150;
+        let mut members: Vec<Vec<f64>> = (0..4)
+            .map(|m| {
+                (0..rows * k)
+                    .map(|i| (((i + 31 * m) * 7919) % 23) as f64 * 0.3 - 3.0)
+                    .collect()
+            })
+            .collect();
+        members[1][5 * k] = f64::INFINITY;
+        for member in &mut members {
+            member[9 * k] = f64::INFINITY;
+        }
+        members[2][17 * k] = f64::NAN;
+        (members, (0..rows).map(|r| (r % 2) as f64).collect())
+    }
+
+    /// A member's outputs output-major (`k × rows`), as the grid pass writes them.
+    fn output_major<T: Copy>(member: &[T], k: usize) -> Vec<T> {
+        (0..k)
+            .flat_map(|j| member.iter().skip(j).step_by(k))
+            .copied()
+            .collect()
+    }
+
     /// The batched mixture equals the per-row one for every head, over several blocks of rows,
     /// including rows with a zero-density member, an all-zero row and a NaN row.
     #[test]
     fn log_mean_likelihood_rows_equals_per_row() {
         for head in every_head() {
             let k = head.n_outputs();
-            let rows = 150;
-            let mut members: Vec<Vec<f64>> = (0..4)
-                .map(|m| {
-                    (0..rows * k)
-                        .map(|i| (((i + 31 * m) * 7919) % 23) as f64 * 0.3 - 3.0)
-                        .collect()
-                })
-                .collect();
-            members[1][5 * k] = f64::INFINITY;
-            for member in &mut members {
-                member[9 * k] = f64::INFINITY;
-            }
-            members[2][17 * k] = f64::NAN;
-            let ys: Vec<f64> = (0..rows).map(|r| (r % 2) as f64).collect();
-            // Output-major, as the grid pass writes them.
-            let by_output: Vec<Vec<f64>> = members
-                .iter()
-                .map(|m| {
-                    (0..k)
-                        .flat_map(|j| m.iter().skip(j).step_by(k))
-                        .copied()
-                        .collect()
-                })
-                .collect();
+            let (members, ys) = mixture_case(k);
+            let rows = ys.len();
+            let by_output: Vec<Vec<f64>> = members.iter().map(|m| output_major(m, k)).collect();
             let views: Vec<&[f64]> = by_output.iter().map(Vec::as_slice).collect();
             let mut got = vec![0.0; rows];
             head.log_mean_likelihood_rows(&views, &ys, &mut got);
@@ -869,22 +876,13 @@ mod tests {
     fn log_mean_likelihood_rows_f32_equals_the_f64_mixture() {
         for head in every_head() {
             let k = head.n_outputs();
-            let rows = 150;
-            // Output-major values on an f32 grid (so that both versions see the same inputs),
-            // residuals up to a few scales.
-            let mut members: Vec<Vec<f32>> = (0..4)
-                .map(|m| {
-                    (0..rows * k)
-                        .map(|i| (((i + 31 * m) * 7919) % 23) as f32 * 0.3 - 3.0)
-                        .collect()
-                })
+            let (members, ys) = mixture_case(k);
+            let rows = ys.len();
+            // Output-major values on an f32 grid, so that both versions see the same inputs.
+            let members: Vec<Vec<f32>> = members
+                .iter()
+                .map(|m| output_major(m, k).iter().map(|&v| v as f32).collect())
                 .collect();
-            members[1][5] = f32::INFINITY;
-            for member in &mut members {
-                member[9] = f32::INFINITY;
-            }
-            members[2][17] = f32::NAN;
-            let ys: Vec<f64> = (0..rows).map(|r| (r % 2) as f64).collect();
             let wide: Vec<Vec<f64>> = members
                 .iter()
                 .map(|m| m.iter().map(|&v| f64::from(v)).collect())
