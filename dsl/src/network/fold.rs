@@ -425,8 +425,12 @@ pub(crate) const FUSED_OUTPUTS: usize = 2;
 pub(crate) const PAD: usize = 16;
 /// Hidden rows per register block.
 const ROWS: usize = 4;
-/// Vectors of columns per block.
+/// Vectors of columns per block with 32 vector registers: 4 × 4 hidden accumulators, 2 × 4
+/// output accumulators, the inputs' four vectors and a broadcast weight.
 const VECTORS: usize = 4;
+/// Vectors of columns per block with 16 (AVX2): 8 + 4 + 2 + 1. Four vectors there spilled the
+/// accumulators to the stack in the inner loop (measured on a Zen 3 machine).
+const VECTORS_NARROW: usize = 2;
 
 impl<T: Real> FusedOutput<'_, T> {
     /// Runs on the best instruction set of this CPU.
@@ -450,16 +454,27 @@ impl<T: Real> FusedOutput<'_, T> {
 
     #[inline(always)]
     fn columns<S: pulp::Simd, const O: usize>(&mut self, simd: S) {
+        if T::wide_registers::<S>() {
+            self.columns_by::<S, O, VECTORS>(simd);
+        } else {
+            self.columns_by::<S, O, VECTORS_NARROW>(simd);
+        }
+    }
+
+    /// Every column, in blocks of at most `NV` vectors.
+    #[inline(always)]
+    fn columns_by<S: pulp::Simd, const O: usize, const NV: usize>(&mut self, simd: S) {
         let lanes = T::lanes::<S>();
         let mut c0 = 0;
         while c0 < self.n {
-            match (self.n - c0) / lanes {
+            let vectors = NV.min((self.n - c0) / lanes);
+            match vectors {
                 1 => self.block::<S, O, 1>(simd, c0),
                 2 => self.block::<S, O, 2>(simd, c0),
                 3 => self.block::<S, O, 3>(simd, c0),
-                _ => self.block::<S, O, VECTORS>(simd, c0),
+                _ => self.block::<S, O, NV>(simd, c0),
             }
-            c0 += VECTORS.min((self.n - c0) / lanes) * lanes;
+            c0 += vectors * lanes;
         }
     }
 
@@ -495,15 +510,18 @@ impl<T: Real> FusedOutput<'_, T> {
         out: &mut [[T::Vector<S>; NV]; O],
     ) {
         let width = NV * T::lanes::<S>();
+        // Fixed-size views taken once, so that the loops below index without bounds checks.
+        let bias: &[T; M] = fixed(&self.bias[i0..]);
+        let w2: [&[T; M]; O] = std::array::from_fn(|o| fixed(&self.w2[o * self.w2_stride + i0..]));
         let mut acc = [[T::splat(simd, T::ZERO); NV]; M];
-        for (r, acc_r) in acc.iter_mut().enumerate() {
-            *acc_r = [T::splat(simd, self.bias[i0 + r]); NV];
+        for (acc_r, &b) in acc.iter_mut().zip(bias) {
+            *acc_r = [T::splat(simd, b); NV];
         }
         for q in 0..self.k {
             let start = q * self.n + c0;
             let (row, _) = T::vectors::<S>(&self.inputs[start..start + width]);
             let row: &[T::Vector<S>; NV] = row.try_into().expect("NV vectors");
-            let column = &self.weights[q * self.m1 + i0..q * self.m1 + i0 + M];
+            let column: &[T; M] = fixed(&self.weights[q * self.m1 + i0..]);
             for (acc_r, &w) in acc.iter_mut().zip(column) {
                 let w = T::splat(simd, w);
                 for (a, &x) in acc_r.iter_mut().zip(row) {
@@ -517,14 +535,20 @@ impl<T: Real> FusedOutput<'_, T> {
             for h in &mut hidden {
                 *h = T::where_positive(simd, *h, *h);
             }
-            for (o, out_o) in out.iter_mut().enumerate() {
-                let w = T::splat(simd, self.w2[o * self.w2_stride + i0 + r]);
+            for (out_o, w2_o) in out.iter_mut().zip(&w2) {
+                let w = T::splat(simd, w2_o[r]);
                 for (y, &h) in out_o.iter_mut().zip(&hidden) {
                     *y = T::fma(simd, w, h, *y);
                 }
             }
         }
     }
+}
+
+/// The first `N` elements of `x` as an array.
+#[inline(always)]
+fn fixed<T, const N: usize>(x: &[T]) -> &[T; N] {
+    x[..N].try_into().expect("N elements")
 }
 
 impl<T: Real> pulp::WithSimd for FusedOutput<'_, T> {

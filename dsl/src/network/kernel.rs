@@ -49,6 +49,13 @@ pub(crate) trait Real:
     type Vector<S: Simd>: Copy;
     /// `S`'s vector lanes of this type.
     fn lanes<S: Simd>() -> usize;
+    /// Whether `S`'s vectors are 512-bit: AVX-512, with 32 vector registers, against the 16 of
+    /// AVX2 (and the scalar fallback's). A register block sized for 32 spills to the stack on
+    /// 16, so a kernel can size its blocks by this.
+    #[inline(always)]
+    fn wide_registers<S: Simd>() -> bool {
+        size_of::<Self::Vector<S>>() >= 64
+    }
     /// Every lane `x`.
     fn splat<S: Simd>(simd: S, x: Self) -> Self::Vector<S>;
     /// `a·b + c` lane by lane with one rounding.
