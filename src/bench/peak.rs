@@ -13,35 +13,62 @@ use ofm_dsl::network::Network;
 use serde_json::{Value, json};
 use std::time::Instant;
 
-/// Independent accumulator chains: enough to cover the FMA latency × ports of current cores.
+/// Independent accumulator chains: enough to cover the FMA latency × ports of current cores,
+/// and few enough to stay in registers (12 vectors of the 16 AVX2 has).
 const CHAINS: usize = 12;
 
-/// `iters` rounds of `CHAINS × 8` independent f64 fused multiply–adds (one 512-bit vector per
-/// chain); returns a value that depends on all of them so that none is optimised away.
-#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn fma_chains(iters: u64, x: f64) -> f64 {
-    let mut acc = [[0.0f64; 8]; CHAINS];
-    let b = [x; 8];
+/// `iters` rounds of `CHAINS` independent vectors of `LANES` fused multiply–adds; returns a
+/// value that depends on all of them so that none is optimised away.
+#[inline(always)]
+fn chains<F: Copy + Default + std::iter::Sum, const LANES: usize>(
+    iters: u64,
+    x: F,
+    mul_add: impl Fn(F, F, F) -> F,
+    step: F,
+) -> F {
+    let mut acc = [[F::default(); LANES]; CHAINS];
     for _ in 0..iters {
         for a in acc.iter_mut() {
-            for l in 0..8 {
-                a[l] = a[l].mul_add(b[l], 0.999);
+            for v in a.iter_mut() {
+                *v = mul_add(*v, x, step);
             }
         }
     }
-    acc.iter().flatten().sum()
+    acc.iter().flatten().copied().sum()
 }
 
-/// [`fma_chains`] in f32: 16 lanes per vector.
+/// [`chains`] of f64 in the widest vectors of this CPU (AVX-512's 8 lanes or AVX2's 4: chains
+/// of two AVX2 vectors would need 24 registers and spill); returns the value and the FMAs per
+/// round.
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn fma_chains_f32(iters: u64, x: f32) -> f32 {
-    let mut acc = [[0.0f32; 16]; CHAINS];
-    for _ in 0..iters {
-        for a in acc.iter_mut() {
-            *a = a.map(|v| v.mul_add(x, 0.999));
-        }
+fn fma_chains(iters: u64, x: f64) -> (f64, u64) {
+    if multiversion::target::selected_target!().supports_feature_str("avx512f") {
+        (
+            chains::<f64, 8>(iters, x, f64::mul_add, 0.999),
+            8 * CHAINS as u64,
+        )
+    } else {
+        (
+            chains::<f64, 4>(iters, x, f64::mul_add, 0.999),
+            4 * CHAINS as u64,
+        )
     }
-    acc.iter().flatten().sum()
+}
+
+/// [`fma_chains`] in f32: 16 or 8 lanes per vector.
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
+fn fma_chains_f32(iters: u64, x: f32) -> (f32, u64) {
+    if multiversion::target::selected_target!().supports_feature_str("avx512f") {
+        (
+            chains::<f32, 16>(iters, x, f32::mul_add, 0.999),
+            16 * CHAINS as u64,
+        )
+    } else {
+        (
+            chains::<f32, 8>(iters, x, f32::mul_add, 0.999),
+            8 * CHAINS as u64,
+        )
+    }
 }
 
 /// Sustained f64 and f32 FLOP/s (2 per FMA) of one thread, each the median of 5 runs of ~0.1 s.
@@ -54,13 +81,15 @@ fn gflops_per_thread() -> (f64, f64) {
     };
     let f64_rate = median(&|| {
         let t = Instant::now();
-        std::hint::black_box(fma_chains(iters, std::hint::black_box(0.5)));
-        (iters * CHAINS as u64 * 8 * 2) as f64 / t.elapsed().as_secs_f64() * 1e-9
+        let (value, fmas) = fma_chains(iters, std::hint::black_box(0.5));
+        std::hint::black_box(value);
+        (iters * fmas * 2) as f64 / t.elapsed().as_secs_f64() * 1e-9
     });
     let f32_rate = median(&|| {
         let t = Instant::now();
-        std::hint::black_box(fma_chains_f32(iters, std::hint::black_box(0.5)));
-        (iters * CHAINS as u64 * 16 * 2) as f64 / t.elapsed().as_secs_f64() * 1e-9
+        let (value, fmas) = fma_chains_f32(iters, std::hint::black_box(0.5));
+        std::hint::black_box(value);
+        (iters * fmas * 2) as f64 / t.elapsed().as_secs_f64() * 1e-9
     });
     (f64_rate, f32_rate)
 }
