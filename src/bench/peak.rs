@@ -17,58 +17,56 @@ use std::time::Instant;
 /// and few enough to stay in registers (12 vectors of the 16 AVX2 has).
 const CHAINS: usize = 12;
 
-/// `iters` rounds of `CHAINS` independent vectors of `LANES` fused multiply–adds; returns a
-/// value that depends on all of them so that none is optimised away.
-#[inline(always)]
-fn chains<F: Copy + Default + std::iter::Sum, const LANES: usize>(
+/// `iters` rounds of `CHAINS` independent f64 and f32 vector multiply–adds in the widest
+/// vectors of this CPU, by pulp's run-time dispatch (as the kernels are): one vector per chain,
+/// so that the chains stay in registers on AVX2's 16 as on AVX-512's 32.
+struct FmaChains {
     iters: u64,
-    x: F,
-    mul_add: impl Fn(F, F, F) -> F,
-    step: F,
-) -> F {
-    let mut acc = [[F::default(); LANES]; CHAINS];
-    for _ in 0..iters {
-        for a in acc.iter_mut() {
-            for v in a.iter_mut() {
-                *v = mul_add(*v, x, step);
+    x: f64,
+    f32: bool,
+}
+
+impl pulp::WithSimd for FmaChains {
+    /// A value that depends on every chain (so that none is optimised away) and the lanes per
+    /// vector.
+    type Output = (f64, u64);
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, simd: S) -> (f64, u64) {
+        if self.f32 {
+            let (b, c) = (simd.splat_f32s(self.x as f32), simd.splat_f32s(0.999));
+            let mut acc = [simd.splat_f32s(0.0); CHAINS];
+            for _ in 0..self.iters {
+                for a in acc.iter_mut() {
+                    *a = simd.mul_add_f32s(*a, b, c);
+                }
             }
+            let sum = acc.iter().map(|&a| simd.reduce_sum_f32s(a) as f64).sum();
+            (sum, S::F32_LANES as u64)
+        } else {
+            let (b, c) = (simd.splat_f64s(self.x), simd.splat_f64s(0.999));
+            let mut acc = [simd.splat_f64s(0.0); CHAINS];
+            for _ in 0..self.iters {
+                for a in acc.iter_mut() {
+                    *a = simd.mul_add_f64s(*a, b, c);
+                }
+            }
+            let sum = acc.iter().map(|&a| simd.reduce_sum_f64s(a)).sum();
+            (sum, S::F64_LANES as u64)
         }
     }
-    acc.iter().flatten().copied().sum()
 }
 
-/// [`chains`] of f64 in the widest vectors of this CPU (AVX-512's 8 lanes or AVX2's 4: chains
-/// of two AVX2 vectors would need 24 registers and spill); returns the value and the FMAs per
-/// round.
-#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn fma_chains(iters: u64, x: f64) -> (f64, u64) {
-    if multiversion::target::selected_target!().supports_feature_str("avx512f") {
-        (
-            chains::<f64, 8>(iters, x, f64::mul_add, 0.999),
-            8 * CHAINS as u64,
-        )
-    } else {
-        (
-            chains::<f64, 4>(iters, x, f64::mul_add, 0.999),
-            4 * CHAINS as u64,
-        )
-    }
-}
-
-/// [`fma_chains`] in f32: 16 or 8 lanes per vector.
-#[multiversion::multiversion(targets("x86_64+avx512f+avx512vl+avx2+fma", "x86_64+avx2+fma"))]
-fn fma_chains_f32(iters: u64, x: f32) -> (f32, u64) {
-    if multiversion::target::selected_target!().supports_feature_str("avx512f") {
-        (
-            chains::<f32, 16>(iters, x, f32::mul_add, 0.999),
-            16 * CHAINS as u64,
-        )
-    } else {
-        (
-            chains::<f32, 8>(iters, x, f32::mul_add, 0.999),
-            8 * CHAINS as u64,
-        )
-    }
+/// FLOP/s (2 per FMA, in GFLOP/s) of one run of [`FmaChains`].
+fn fma_rate(iters: u64, f32: bool) -> f64 {
+    let t = Instant::now();
+    let (value, lanes) = pulp::Arch::new().dispatch(FmaChains {
+        iters,
+        x: std::hint::black_box(0.5),
+        f32,
+    });
+    std::hint::black_box(value);
+    (iters * CHAINS as u64 * lanes * 2) as f64 / t.elapsed().as_secs_f64() * 1e-9
 }
 
 /// Sustained f64 and f32 FLOP/s (2 per FMA) of one thread, each the median of 5 runs of ~0.1 s.
@@ -79,18 +77,8 @@ fn gflops_per_thread() -> (f64, f64) {
         rates.sort_by(f64::total_cmp);
         rates[2]
     };
-    let f64_rate = median(&|| {
-        let t = Instant::now();
-        let (value, fmas) = fma_chains(iters, std::hint::black_box(0.5));
-        std::hint::black_box(value);
-        (iters * fmas * 2) as f64 / t.elapsed().as_secs_f64() * 1e-9
-    });
-    let f32_rate = median(&|| {
-        let t = Instant::now();
-        let (value, fmas) = fma_chains_f32(iters, std::hint::black_box(0.5));
-        std::hint::black_box(value);
-        (iters * fmas * 2) as f64 / t.elapsed().as_secs_f64() * 1e-9
-    });
+    let f64_rate = median(&|| fma_rate(iters, false));
+    let f32_rate = median(&|| fma_rate(iters, true));
     (f64_rate, f32_rate)
 }
 
