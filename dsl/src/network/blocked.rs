@@ -921,7 +921,7 @@ const fn bit_reversed_lanes(lanes: usize) -> [usize; DOTS] {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use rand::{RngExt, SeedableRng};
 
@@ -1096,7 +1096,9 @@ mod tests {
     }
 
     /// Runs `check()` on the scalar fallback and on each x86 instruction set this machine has.
-    fn on_every_instruction_set<W: WithSimd<Output = ()>>(check: impl Fn() -> W) {
+    pub(in crate::network) fn on_every_instruction_set<W: WithSimd<Output = ()>>(
+        check: impl Fn() -> W,
+    ) {
         Simd::vectorize(pulp::Scalar::new(), check());
         #[cfg(target_arch = "x86_64")]
         {

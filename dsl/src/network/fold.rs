@@ -686,8 +686,21 @@ mod tests {
                     }
                 }
             } else {
-                let mut out = vec![T::ZERO; outputs * stride];
-                FusedOutput {
+                let check = |out: &[T]| {
+                    for p in 0..n_z {
+                        let h = hidden(p);
+                        for o in 0..outputs {
+                            let want: f64 = (0..m1).map(|i| w2_r[o * (m1 + d) + i] * h[i]).sum();
+                            close(
+                                out[o * stride + p].to_f64(),
+                                want,
+                                &format!("output {o} at {p}"),
+                            );
+                        }
+                    }
+                };
+                // The operands, with an output buffer to be given.
+                let fused = |out: &'static mut [T]| FusedOutput {
                     m1,
                     n: stride,
                     k,
@@ -697,20 +710,37 @@ mod tests {
                     w2: &w2_t,
                     w2_stride: m1 + d,
                     outputs,
+                    out,
+                };
+                let mut out = vec![T::ZERO; outputs * stride];
+                FusedOutput {
                     out: &mut out,
+                    ..fused(&mut [])
                 }
                 .run();
-                for p in 0..n_z {
-                    let h = hidden(p);
-                    for o in 0..outputs {
-                        let want: f64 = (0..m1).map(|i| w2_r[o * (m1 + d) + i] * h[i]).sum();
-                        close(
-                            out[o * stride + p].to_f64(),
-                            want,
-                            &format!("output {o} at {p}"),
-                        );
+                check(&out);
+                // Each instruction set's register blocks (four or two vectors of columns, or
+                // scalars), not only this machine's best.
+                struct OnSimd<'a, T> {
+                    fused: FusedOutput<'a, T>,
+                    check: &'a dyn Fn(&[T]),
+                }
+                impl<T: Real> pulp::WithSimd for OnSimd<'_, T> {
+                    type Output = ();
+                    fn with_simd<S: pulp::Simd>(self, simd: S) {
+                        let mut out = vec![T::ZERO; self.fused.outputs * self.fused.n];
+                        FusedOutput {
+                            out: &mut out,
+                            ..self.fused
+                        }
+                        .with_simd(simd);
+                        (self.check)(&out);
                     }
                 }
+                blocked::tests::on_every_instruction_set(|| OnSimd {
+                    fused: fused(&mut []),
+                    check: &check,
+                });
             }
         }
         // A NaN latent term leaves the block to the dense product.
