@@ -15,10 +15,15 @@ use std::ops::Range;
 
 /// Rows of `C` one register block of [`gemm`] holds.
 const ROWS: usize = 4;
-/// Vectors of columns per row of one block of [`gemm`]: 4 × 4 = 16 accumulators, enough
-/// independent chains to hide the FMA latency on two ports while leaving registers for the
-/// operands.
+/// Vectors of columns per row of one block of [`gemm`] with 32 vector registers (AVX-512):
+/// 4 × 4 = 16 accumulators, enough independent chains to hide the FMA latency on two ports
+/// while leaving registers for the operands.
 const VECTORS: usize = 4;
+/// Vectors of columns per row of one block with 16 (AVX2): 4 × 3 accumulators, B's three
+/// vectors and a broadcast fill the sixteen registers. On a Zen 3 machine 4 × 4 kept six of
+/// its accumulators on the stack in the inner loop; BLIS's 6 × 2 for Haswell fits as well but
+/// ran 3.5 % more instructions per training step.
+const VECTORS_NARROW: usize = 3;
 /// Size of B above which [`gemm`] copies each panel of B to a contiguous buffer (when at least
 /// eight row blocks reuse it): beyond about half of L1, B's rows are far apart.
 const PACK_BYTES: usize = 32 * 1024;
@@ -310,10 +315,7 @@ pub(crate) fn gemm<T: Real>(
         return;
     }
     let b = &b[..k * n];
-    assert!(
-        a.len() > (m - 1) * a.row_stride() + (k - 1) * a.col_stride(),
-        "blocked::gemm: A shorter than {m} × {k}"
-    );
+    assert!(a.holds(m, k), "blocked::gemm: A shorter than {m} × {k}");
     Arch::new().dispatch(Product {
         m,
         n,
@@ -380,6 +382,16 @@ impl<T: Real> WithSimd for Product<'_, T> {
 impl<T: Real> Product<'_, T> {
     #[inline(always)]
     fn run<S: Simd, F: Finish<T>>(self, simd: S, finish: F) {
+        if T::wide_registers::<S>() {
+            self.run_by::<S, F, VECTORS>(simd, finish);
+        } else {
+            self.run_by::<S, F, VECTORS_NARROW>(simd, finish);
+        }
+    }
+
+    /// The product in blocks of [`ROWS`] rows by `NV` vectors of columns.
+    #[inline(always)]
+    fn run_by<S: Simd, F: Finish<T>, const NV: usize>(self, simd: S, finish: F) {
         let Product {
             m,
             n,
@@ -390,9 +402,25 @@ impl<T: Real> Product<'_, T> {
             accumulate,
             ..
         } = self;
+        // A transposed A's elements of one row block at one `p` are adjacent; copied once,
+        // block after block, they are read in order with no bounds check per `p` and column
+        // block.
+        let packed_a: Vec<T> = match a {
+            Strided::Rows { .. } => Vec::new(),
+            Strided::Columns { data, ld } => {
+                let mut packed = Vec::with_capacity(m * k);
+                for i0 in (0..m).step_by(ROWS) {
+                    let rows = ROWS.min(m - i0);
+                    for p in 0..k {
+                        packed.extend_from_slice(&data[p * ld + i0..p * ld + i0 + rows]);
+                    }
+                }
+                packed
+            }
+        };
         // Panels of columns outermost, so that a panel of B (k × one block) stays in L1 while
         // every row block of C uses it.
-        let panel = VECTORS * T::lanes::<S>();
+        let panel = NV * T::lanes::<S>();
         // A tall, wide B spreads a panel over many pages; when enough row blocks reuse it, the
         // panel is first copied to a contiguous buffer, as packing GEMMs do.
         let pack = m >= 8 * ROWS && k * n * size_of::<T>() > PACK_BYTES;
@@ -414,31 +442,43 @@ impl<T: Real> Product<'_, T> {
                     i0,
                     n,
                     k,
-                    a,
                     b,
                     ldb,
                     b_shift,
                     accumulate,
                     finish,
                 };
+                let a = match a {
+                    Strided::Rows { data, ld } => BlockOfA::Rows { data, ld },
+                    Strided::Columns { .. } => BlockOfA::Packed(&packed_a[i0 * k..]),
+                };
                 let columns = columns.clone();
                 match m - i0 {
-                    1 => rows.run::<S, 1>(simd, columns, c_rows),
-                    2 => rows.run::<S, 2>(simd, columns, c_rows),
-                    3 => rows.run::<S, 3>(simd, columns, c_rows),
-                    _ => rows.run::<S, ROWS>(simd, columns, c_rows),
+                    1 => rows.run::<S, 1, NV>(simd, a, columns, c_rows),
+                    2 => rows.run::<S, 2, NV>(simd, a, columns, c_rows),
+                    3 => rows.run::<S, 3, NV>(simd, a, columns, c_rows),
+                    _ => rows.run::<S, ROWS, NV>(simd, a, columns, c_rows),
                 }
             }
         }
     }
 }
 
+/// Where a row block of a [`Product`] reads its rows of `A`.
+#[derive(Clone, Copy)]
+enum BlockOfA<'a, T> {
+    /// In place: element `(i, p)` at `data[i·ld + p]`, `i` from the product's first row.
+    Rows { data: &'a [T], ld: usize },
+    /// Copied: the block's elements at `p = 0, 1, …` one after another, `M` at a time.
+    Packed(&'a [T]),
+}
+
 /// Rows `i0..i0 + M` of a [`Product`], finished by `F`.
+#[derive(Clone, Copy)]
 struct RowBlock<'a, T, F> {
     i0: usize,
     n: usize,
     k: usize,
-    a: Strided<'a, T>,
     /// B with row stride `ldb`, its column `j − b_shift` holding column `j` of the product.
     b: &'a [T],
     ldb: usize,
@@ -448,20 +488,81 @@ struct RowBlock<'a, T, F> {
 }
 
 impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
+    /// Writes `columns` of the block's `M` rows of `C` into `c` (those rows), in blocks of
+    /// `NV` vectors.
+    #[inline(always)]
+    fn run<S: Simd, const M: usize, const NV: usize>(
+        self,
+        simd: S,
+        a: BlockOfA<'_, T>,
+        columns: Range<usize>,
+        c: &mut [T],
+    ) {
+        // The block's `M` elements of A at each `p` come through slices of known length taken
+        // here, so that the loops over `p` index them without a bounds check.
+        match a {
+            BlockOfA::Rows { data, ld } => {
+                let rows: [&[T]; M] =
+                    std::array::from_fn(|i| &data[(self.i0 + i) * ld..][..self.k]);
+                self.columns::<S, M, NV>(simd, columns, c, |p| std::array::from_fn(|i| rows[i][p]));
+            }
+            BlockOfA::Packed(panel) => {
+                let (at_p, _) = panel[..M * self.k].as_chunks::<M>();
+                assert_eq!(at_p.len(), self.k);
+                self.columns::<S, M, NV>(simd, columns, c, |p| at_p[p]);
+            }
+        }
+    }
+
+    /// [`run`](RowBlock::run) with `a_at(p)` the block's elements of A at `p`.
+    #[inline(always)]
+    fn columns<S: Simd, const M: usize, const NV: usize>(
+        self,
+        simd: S,
+        columns: Range<usize>,
+        c: &mut [T],
+        a_at: impl Fn(usize) -> [T; M] + Copy,
+    ) {
+        let lanes = T::lanes::<S>();
+        let (mut c0, end) = (columns.start, columns.end);
+        // Blocks of `NV` vectors, then of two and one (so that a narrow remainder still keeps
+        // several multiply–add chains going), then a partial vector.
+        while c0 + NV * lanes <= end {
+            self.vectors::<S, M, NV>(simd, c0, c, a_at);
+            c0 += NV * lanes;
+        }
+        if c0 + 2 * lanes <= end {
+            self.vectors::<S, M, 2>(simd, c0, c, a_at);
+            c0 += 2 * lanes;
+        }
+        if c0 + lanes <= end {
+            self.vectors::<S, M, 1>(simd, c0, c, a_at);
+            c0 += lanes;
+        }
+        if c0 < end {
+            self.partial::<S, M>(simd, c0..end, c, a_at);
+        }
+    }
+
     /// Columns `c0..c0 + NV·lanes` of the block's `M` rows of `C` into `c` (those rows).
     #[inline(always)]
-    fn vectors<S: Simd, const M: usize, const NV: usize>(&self, simd: S, c0: usize, c: &mut [T]) {
+    fn vectors<S: Simd, const M: usize, const NV: usize>(
+        self,
+        simd: S,
+        c0: usize,
+        c: &mut [T],
+        a_at: impl Fn(usize) -> [T; M],
+    ) {
         let RowBlock {
             i0,
             n,
             k,
-            a,
             b,
             ldb,
             b_shift,
             accumulate,
             finish,
-        } = *self;
+        } = self;
         let width = NV * T::lanes::<S>();
         let zero = T::splat(simd, T::ZERO);
         let mut acc = [[zero; NV]; M];
@@ -477,8 +578,8 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
             let start = p * ldb + c0 - b_shift;
             let (row, _) = T::vectors::<S>(&b[start..start + width]);
             let row: &[T::Vector<S>; NV] = row.try_into().expect("NV vectors");
-            for (i, acc_i) in acc.iter_mut().enumerate() {
-                let w = T::splat(simd, a.at(i0 + i, p));
+            for (acc_i, &a_ip) in acc.iter_mut().zip(&a_at(p)) {
+                let w = T::splat(simd, a_ip);
                 for (v, &x) in acc_i.iter_mut().zip(row) {
                     *v = T::fma(simd, w, x, *v);
                 }
@@ -492,56 +593,43 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
         }
     }
 
-    /// Writes `columns` of the block's `M` rows of `C` into `c` (those rows).
+    /// The last `columns` (fewer than a vector) of the block's `M` rows, in partial vectors
+    /// (the lanes past the end are zero and not stored).
     #[inline(always)]
-    fn run<S: Simd, const M: usize>(&self, simd: S, columns: Range<usize>, c: &mut [T]) {
+    fn partial<S: Simd, const M: usize>(
+        self,
+        simd: S,
+        columns: Range<usize>,
+        c: &mut [T],
+        a_at: impl Fn(usize) -> [T; M],
+    ) {
         let RowBlock {
             i0,
             n,
             k,
-            a,
             b,
             ldb,
             b_shift,
             accumulate,
             finish,
-        } = *self;
-        let lanes = T::lanes::<S>();
-        let zero = T::splat(simd, T::ZERO);
-        let (mut c0, end) = (columns.start, columns.end);
-        // Blocks of four vectors, then of two and one (so that a narrow remainder still keeps
-        // several multiply–add chains going), then a partial vector.
-        while c0 + VECTORS * lanes <= end {
-            self.vectors::<S, M, VECTORS>(simd, c0, c);
-            c0 += VECTORS * lanes;
-        }
-        if c0 + 2 * lanes <= end {
-            self.vectors::<S, M, 2>(simd, c0, c);
-            c0 += 2 * lanes;
-        }
-        if c0 + lanes <= end {
-            self.vectors::<S, M, 1>(simd, c0, c);
-            c0 += lanes;
-        }
-        // The last columns in partial vectors (the lanes past `end` are zero and not stored).
-        if c0 < end {
-            let mut acc = [zero; M];
-            if accumulate {
-                for (i, v) in acc.iter_mut().enumerate() {
-                    *v = T::load_partial(simd, &c[i * n + c0..i * n + end]);
-                }
+        } = self;
+        let (c0, end) = (columns.start, columns.end);
+        let mut acc = [T::splat(simd, T::ZERO); M];
+        if accumulate {
+            for (i, v) in acc.iter_mut().enumerate() {
+                *v = T::load_partial(simd, &c[i * n + c0..i * n + end]);
             }
-            for p in 0..k {
-                let start = p * ldb + c0 - b_shift;
-                let x = T::load_partial(simd, &b[start..start + (end - c0)]);
-                for (i, v) in acc.iter_mut().enumerate() {
-                    *v = T::fma(simd, T::splat(simd, a.at(i0 + i, p)), x, *v);
-                }
+        }
+        for p in 0..k {
+            let start = p * ldb + c0 - b_shift;
+            let x = T::load_partial(simd, &b[start..start + (end - c0)]);
+            for (v, &a_ip) in acc.iter_mut().zip(&a_at(p)) {
+                *v = T::fma(simd, T::splat(simd, a_ip), x, *v);
             }
-            for (i, &v) in acc.iter().enumerate() {
-                let v = finish.partial(simd, n, i0 + i, c0, end, v);
-                T::store_partial(simd, &mut c[i * n + c0..i * n + end], v);
-            }
+        }
+        for (i, &v) in acc.iter().enumerate() {
+            let v = finish.partial(simd, n, i0 + i, c0, end, v);
+            T::store_partial(simd, &mut c[i * n + c0..i * n + end], v);
         }
     }
 }
@@ -554,7 +642,7 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
 /// accumulates from `C` over `p = 0, 1, …` in order with fused multiply–adds, the vectors
 /// running across columns. The remaining columns (all of them, for fewer rows) are dot products,
 /// sixteen at a time (4 × 4, 8 × 2 for one or two columns, or 2 × 8 and 1 × 16 for the last
-/// rows): lane `l` sums the terms `p ≡ l` (mod lanes) in order, the lanes are added in a fixed
+/// rows; twelve with AVX2's 16 vector registers, 4 × 3, 6 × 2, 2 × 6 and 1 × 12): lane `l` sums the terms `p ≡ l` (mod lanes) in order, the lanes are added in a fixed
 /// tree, and the sum is added to `C`. Results are deterministic on a machine but may differ in
 /// rounding between vector widths.
 pub(crate) fn gemm_abt<T: Real>(
@@ -627,11 +715,23 @@ impl<T: Real> WithSimd for Dots<'_, T> {
         }
         let mut i0 = 0;
         while i0 < self.m {
-            i0 += match (self.m - i0, self.n - wide) {
-                (1, _) => self.rows::<S, 1, 16>(simd, &tree, i0, wide),
-                (8.., 1 | 2) => self.rows::<S, 8, 2>(simd, &tree, i0, wide),
-                (2 | 3, _) => self.rows::<S, 2, 8>(simd, &tree, i0, wide),
-                _ => self.rows::<S, 4, 4>(simd, &tree, i0, wide),
+            let shape = (self.m - i0, self.n - wide);
+            // Sixteen accumulators with 32 vector registers, twelve with 16 (AVX2), where
+            // sixteen spilled to the stack in the inner loop.
+            i0 += if T::wide_registers::<S>() {
+                match shape {
+                    (1, _) => self.rows::<S, 1, 16>(simd, &tree, i0, wide),
+                    (8.., 1 | 2) => self.rows::<S, 8, 2>(simd, &tree, i0, wide),
+                    (2 | 3, _) => self.rows::<S, 2, 8>(simd, &tree, i0, wide),
+                    _ => self.rows::<S, 4, 4>(simd, &tree, i0, wide),
+                }
+            } else {
+                match shape {
+                    (1, _) => self.rows::<S, 1, 12>(simd, &tree, i0, wide),
+                    (6.., 1 | 2) => self.rows::<S, 6, 2>(simd, &tree, i0, wide),
+                    (2 | 3, _) => self.rows::<S, 2, 6>(simd, &tree, i0, wide),
+                    _ => self.rows::<S, 4, 3>(simd, &tree, i0, wide),
+                }
             };
         }
     }
@@ -665,10 +765,14 @@ impl<T: Real> Dots<'_, T> {
                 }
             }
             let panel = &panel[..terms * lanes];
+            let wide_registers = T::wide_registers::<S>();
             let mut i0 = 0;
             while i0 < m {
+                // At most twelve accumulators with 16 vector registers (AVX2), where sixteen
+                // spilled to the stack in the inner loop.
                 i0 += match m - i0 {
-                    16.. => self.outer_rows::<S, 16>(simd, i0, j0, p0, panel),
+                    16.. if wide_registers => self.outer_rows::<S, 16>(simd, i0, j0, p0, panel),
+                    12.. if !wide_registers => self.outer_rows::<S, 12>(simd, i0, j0, p0, panel),
                     8.. => self.outer_rows::<S, 8>(simd, i0, j0, p0, panel),
                     4.. => self.outer_rows::<S, 4>(simd, i0, j0, p0, panel),
                     2.. => self.outer_rows::<S, 2>(simd, i0, j0, p0, panel),
@@ -715,7 +819,7 @@ impl<T: Real> Dots<'_, T> {
     }
 
     /// Rows `i0..i0 + MR` of `C` by dot products, `NR` columns at a time from column `j_start`
-    /// (`MR · NR` = [`DOTS`]); returns `MR`.
+    /// (`MR · NR` ≤ [`DOTS`]); returns `MR`.
     #[inline(always)]
     fn rows<S: Simd, const MR: usize, const NR: usize>(
         &mut self,
@@ -745,14 +849,14 @@ impl<T: Real> Dots<'_, T> {
                 }
             }
             let mut flat = [zero; DOTS];
-            for (t, f) in flat.iter_mut().enumerate() {
+            for (t, f) in flat.iter_mut().enumerate().take(MR * NR) {
                 *f = acc[t / NR][t % NR];
             }
             let mut sums = tree.sums(simd, flat);
             // The terms past the whole vectors, in order after them (none for a batch of 160).
             let tail = whole * lanes..k;
             if !tail.is_empty() {
-                for (t, s) in sums.iter_mut().enumerate() {
+                for (t, s) in sums.iter_mut().enumerate().take(MR * NR) {
                     let (row, col) = (i0 + t / NR, rj[t % NR]);
                     let a_tail = &a[row * k + tail.start..row * k + k];
                     let b_tail = &b[col * k + tail.start..col * k + k];
@@ -953,66 +1057,93 @@ pub(super) mod tests {
         v.iter().map(|&x| x as f32).collect()
     }
 
+    /// [`gemm`] with no epilogue on the instruction set `simd`.
+    fn gemm_on<T: Real, S: Simd>(
+        simd: S,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: Strided<'_, T>,
+        b: &[T],
+        c: &mut [T],
+        accumulate: bool,
+    ) {
+        if k == 0 {
+            // Handled before the dispatch.
+            return gemm(m, n, k, a, b, c, accumulate, Epilogue::Store);
+        }
+        assert!(a.holds(m, k));
+        let product = Product {
+            m,
+            n,
+            k,
+            a,
+            b: &b[..k * n],
+            c: &mut c[..m * n],
+            accumulate,
+            epilogue: Epilogue::Store,
+        };
+        Simd::vectorize(simd, product);
+    }
+
     /// Every path of the kernel (whole blocks, single vectors, scalar columns, 1–4 rows),
-    /// plain and transposed `A`, accumulating or not, in both precisions.
+    /// plain and transposed `A`, accumulating or not, in both precisions, on every instruction
+    /// set (and so with each register block).
     #[test]
     fn gemm_matches_naive() {
-        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(11);
-        for &(m, n, k) in &[
-            (1, 1, 1),
-            (64, 160, 18),
-            (18, 160, 64),
-            (2, 160, 66),
-            (5, 77, 3),
-            (7, 9, 5),
-            (3, 129, 17),
-            (6, 40, 0),
-            (37, 300, 40),
-        ] {
-            // Rows adjacent, columns adjacent, neither.
-            for (rs, cs) in [(k + 1, 1), (1, m), (2 * k + 1, 2)] {
-                let a = rand_vec(&mut rng, m.max(1) * (2 * k + 1));
-                let b = rand_vec(&mut rng, k * n);
-                let want = naive(m, n, k, &a, (rs, cs), &b);
-                let c0 = rand_vec(&mut rng, m * n);
-                for accumulate in [false, true] {
-                    let mut c = c0.clone();
-                    gemm(
-                        m,
-                        n,
-                        k,
-                        Strided::with_strides(&a, rs, cs),
-                        &b,
-                        &mut c,
-                        accumulate,
-                        Epilogue::Store,
-                    );
-                    let mut c32 = to_f32(&c0);
-                    let a32 = to_f32(&a);
-                    let a32 = Strided::with_strides(&a32, rs, cs);
-                    gemm(
-                        m,
-                        n,
-                        k,
-                        a32,
-                        &to_f32(&b),
-                        &mut c32,
-                        accumulate,
-                        Epilogue::Store,
-                    );
-                    for i in 0..m * n {
-                        let w = want[i] + if accumulate { c0[i] } else { 0.0 };
-                        // ≤ 66 products of numbers in [-1, 1]: f64 rounding ≪ 1e-12; f32
-                        // inputs and sums, 67 terms × 6e-8 relative each < 1e-5.
-                        assert!((c[i] - w).abs() < 1e-12, "{m}×{n}×{k} at {i}");
-                        assert!(
-                            (f64::from(c32[i]) - w).abs() < 1e-5,
-                            "f32 {m}×{n}×{k} at {i}"
-                        );
+        struct Check;
+        impl WithSimd for Check {
+            type Output = ();
+            fn with_simd<S: Simd>(self, simd: S) {
+                let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(11);
+                for &(m, n, k) in &[
+                    (1, 1, 1),
+                    (64, 160, 18),
+                    (18, 160, 64),
+                    (2, 160, 66),
+                    (5, 77, 3),
+                    (7, 9, 5),
+                    (3, 129, 17),
+                    (6, 40, 0),
+                    (37, 300, 40),
+                ] {
+                    // Row-major with a row stride past k, and transposed with one past m.
+                    for (rs, cs) in [(k + 1, 1), (1, m + 1)] {
+                        fn strided<T>(a: &[T], (rs, cs): (usize, usize)) -> Strided<'_, T> {
+                            if cs == 1 {
+                                Strided::rows(a, rs)
+                            } else {
+                                Strided::transposed(a, cs)
+                            }
+                        }
+                        let a = rand_vec(&mut rng, (m + 1) * (k + 1));
+                        let b = rand_vec(&mut rng, k * n);
+                        let want = naive(m, n, k, &a, (rs, cs), &b);
+                        let c0 = rand_vec(&mut rng, m * n);
+                        for accumulate in [false, true] {
+                            let mut c = c0.clone();
+                            gemm_on(simd, m, n, k, strided(&a, (rs, cs)), &b, &mut c, accumulate);
+                            let mut c32 = to_f32(&c0);
+                            let a32 = to_f32(&a);
+                            let a32 = strided(&a32, (rs, cs));
+                            let b32 = to_f32(&b);
+                            gemm_on(simd, m, n, k, a32, &b32, &mut c32, accumulate);
+                            for i in 0..m * n {
+                                let w = want[i] + if accumulate { c0[i] } else { 0.0 };
+                                // ≤ 66 products of numbers in [-1, 1]: f64 rounding ≪ 1e-12; f32
+                                // inputs and sums, 67 terms × 6e-8 relative each < 1e-5.
+                                assert!((c[i] - w).abs() < 1e-12, "{m}×{n}×{k} at {i}");
+                                assert!(
+                                    (f64::from(c32[i]) - w).abs() < 1e-5,
+                                    "f32 {m}×{n}×{k} at {i}"
+                                );
+                            }
+                        }
                     }
                 }
             }
         }
+        on_every_instruction_set(|| Check);
     }
 
     /// Sums are in order `p = 0, 1, …` with one rounding per term, whatever the column's path.

@@ -199,55 +199,31 @@ impl_real!(
     partial_store_f32s
 );
 
-/// A matrix operand read through (row, column) strides: element `(i, p)` is `data[i·rs + p·cs]`.
+/// A matrix operand `A` read in place: row-major, or the transpose of a row-major matrix.
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct Strided<'a, T = f64> {
-    data: &'a [T],
-    rs: usize,
-    cs: usize,
+pub(crate) enum Strided<'a, T = f64> {
+    /// Element `(i, p)` at `data[i·ld + p]`.
+    Rows { data: &'a [T], ld: usize },
+    /// Element `(i, p)` at `data[p·ld + i]`: the transpose of a row-major `data`.
+    Columns { data: &'a [T], ld: usize },
 }
 
 impl<'a, T> Strided<'a, T> {
     /// A row-major matrix with row stride `ld`.
     pub fn rows(data: &'a [T], ld: usize) -> Self {
-        Strided {
-            data,
-            rs: ld,
-            cs: 1,
-        }
+        Strided::Rows { data, ld }
     }
     /// The transpose of a row-major matrix with row stride `ld`, read in place.
     pub fn transposed(data: &'a [T], ld: usize) -> Self {
-        Strided {
-            data,
-            rs: 1,
-            cs: ld,
+        Strided::Columns { data, ld }
+    }
+    /// Whether element `(m − 1, k − 1)` (and so every element of an `m × k` matrix) lies in
+    /// the underlying slice.
+    pub fn holds(&self, m: usize, k: usize) -> bool {
+        match *self {
+            Strided::Rows { data, ld } => data.len() > (m - 1) * ld + (k - 1),
+            Strided::Columns { data, ld } => data.len() > (k - 1) * ld + (m - 1),
         }
-    }
-    /// A matrix with element `(i, p)` at `data[i·rs + p·cs]`.
-    #[cfg(test)]
-    pub fn with_strides(data: &'a [T], rs: usize, cs: usize) -> Self {
-        Strided { data, rs, cs }
-    }
-    /// The length of the underlying slice.
-    pub fn len(&self) -> usize {
-        self.data.len()
-    }
-    /// The distance between consecutive rows.
-    pub fn row_stride(&self) -> usize {
-        self.rs
-    }
-    /// The distance between consecutive columns.
-    pub fn col_stride(&self) -> usize {
-        self.cs
-    }
-}
-
-impl<T: Copy> Strided<'_, T> {
-    /// Element `(i, p)`.
-    #[inline(always)]
-    pub fn at(&self, i: usize, p: usize) -> T {
-        self.data[i * self.rs + p * self.cs]
     }
 }
 
