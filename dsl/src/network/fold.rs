@@ -21,6 +21,8 @@
 use super::aligned::Aligned;
 use super::kernel::Real;
 use multiversion::multiversion;
+use std::iter::Zip;
+use std::slice::ChunksExact;
 
 /// The first two layers' weights, row-major with their input widths as strides.
 pub(crate) struct TwoLayers<'a, T> {
@@ -432,7 +434,13 @@ const VECTORS: usize = 4;
 /// accumulators to the stack in the inner loop (measured on a Zen 3 machine).
 const VECTORS_NARROW: usize = 2;
 
-impl<T: Real> FusedOutput<'_, T> {
+/// The inner dimension's terms of a [`FusedOutput`]: at each `q`, the inputs' row and the
+/// weights' column, as slices of known length, so that the bounds a block reads them at stay
+/// the same for every `q` and are checked once, before its loop. Made once per product and
+/// cloned per block, since counting the chunks is a division.
+type Terms<'a, T> = Zip<ChunksExact<'a, T>, ChunksExact<'a, T>>;
+
+impl<'a, T: Real> FusedOutput<'a, T> {
     /// Runs on the best instruction set of this CPU.
     pub fn run(self) {
         assert!(
@@ -465,14 +473,19 @@ impl<T: Real> FusedOutput<'_, T> {
     #[inline(always)]
     fn columns_by<S: pulp::Simd, const O: usize, const NV: usize>(&mut self, simd: S) {
         let lanes = T::lanes::<S>();
+        let (inputs, weights) = (self.inputs, self.weights);
+        // (An empty operand yields no terms, and then no block reads them.)
+        let terms = inputs[..self.k * self.n]
+            .chunks_exact(self.n.max(1))
+            .zip(weights[..self.k * self.m1].chunks_exact(self.m1.max(1)));
         let mut c0 = 0;
         while c0 < self.n {
             let vectors = NV.min((self.n - c0) / lanes);
             match vectors {
-                1 => self.block::<S, O, 1>(simd, c0),
-                2 => self.block::<S, O, 2>(simd, c0),
-                3 => self.block::<S, O, 3>(simd, c0),
-                _ => self.block::<S, O, NV>(simd, c0),
+                1 => self.block::<S, O, 1>(simd, &terms, c0),
+                2 => self.block::<S, O, 2>(simd, &terms, c0),
+                3 => self.block::<S, O, 3>(simd, &terms, c0),
+                _ => self.block::<S, O, NV>(simd, &terms, c0),
             }
             c0 += vectors * lanes;
         }
@@ -480,16 +493,21 @@ impl<T: Real> FusedOutput<'_, T> {
 
     /// Columns `c0..c0 + NV·lanes` of every output row.
     #[inline(always)]
-    fn block<S: pulp::Simd, const O: usize, const NV: usize>(&mut self, simd: S, c0: usize) {
+    fn block<S: pulp::Simd, const O: usize, const NV: usize>(
+        &mut self,
+        simd: S,
+        terms: &Terms<'a, T>,
+        c0: usize,
+    ) {
         let zero = T::splat(simd, T::ZERO);
         let mut out = [[zero; NV]; O];
         let mut i0 = 0;
         while i0 + ROWS <= self.m1 {
-            self.rows::<S, O, NV, ROWS>(simd, c0, i0, &mut out);
+            self.rows::<S, O, NV, ROWS>(simd, terms, c0, i0, &mut out);
             i0 += ROWS;
         }
         while i0 < self.m1 {
-            self.rows::<S, O, NV, 1>(simd, c0, i0, &mut out);
+            self.rows::<S, O, NV, 1>(simd, terms, c0, i0, &mut out);
             i0 += 1;
         }
         let width = NV * T::lanes::<S>();
@@ -505,6 +523,7 @@ impl<T: Real> FusedOutput<'_, T> {
     fn rows<S: pulp::Simd, const O: usize, const NV: usize, const M: usize>(
         &self,
         simd: S,
+        terms: &Terms<'a, T>,
         c0: usize,
         i0: usize,
         out: &mut [[T::Vector<S>; NV]; O],
@@ -517,11 +536,10 @@ impl<T: Real> FusedOutput<'_, T> {
         for (acc_r, &b) in acc.iter_mut().zip(bias) {
             *acc_r = [T::splat(simd, b); NV];
         }
-        for q in 0..self.k {
-            let start = q * self.n + c0;
-            let (row, _) = T::vectors::<S>(&self.inputs[start..start + width]);
+        for (row, column) in terms.clone() {
+            let (row, _) = T::vectors::<S>(&row[c0..c0 + width]);
             let row: &[T::Vector<S>; NV] = row.try_into().expect("NV vectors");
-            let column: &[T; M] = fixed(&self.weights[q * self.m1 + i0..]);
+            let column: &[T; M] = fixed(&column[i0..]);
             for (acc_r, &w) in acc.iter_mut().zip(column) {
                 let w = T::splat(simd, w);
                 for (a, &x) in acc_r.iter_mut().zip(row) {
