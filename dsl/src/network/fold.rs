@@ -501,14 +501,24 @@ impl<'a, T: Real> FusedOutput<'a, T> {
     ) {
         let zero = T::splat(simd, T::ZERO);
         let mut out = [[zero; NV]; O];
-        let mut i0 = 0;
-        while i0 + ROWS <= self.m1 {
-            self.rows::<S, O, NV, ROWS>(simd, terms, c0, i0, &mut out);
-            i0 += ROWS;
+        // The bias and the output weights in fixed-size blocks of hidden rows, taken once, so
+        // that no block checks their bounds.
+        let (m1, stride) = (self.m1, self.w2_stride);
+        let (bias_blocks, bias_rest) = self.bias[..m1].as_chunks::<ROWS>();
+        // (`run` asserts the output rows' lengths where there are hidden rows.)
+        let w2_rows: [&[T]; O] =
+            std::array::from_fn(|o| self.w2.get(o * stride..o * stride + m1).unwrap_or_default());
+        let w2_blocks: [&[[T; ROWS]]; O] = std::array::from_fn(|o| w2_rows[o].as_chunks().0);
+        for (i, bias) in bias_blocks.iter().enumerate() {
+            let w2 = std::array::from_fn(|o| &w2_blocks[o][i]);
+            self.rows::<S, O, NV, ROWS>(simd, terms, (c0, i * ROWS), (bias, w2), &mut out);
         }
-        while i0 < self.m1 {
-            self.rows::<S, O, NV, 1>(simd, terms, c0, i0, &mut out);
-            i0 += 1;
+        let i0 = bias_blocks.len() * ROWS;
+        for (r, bias) in bias_rest.iter().enumerate() {
+            let i = i0 + r;
+            let w2 = std::array::from_fn(|o| std::array::from_ref(&w2_rows[o][i]));
+            let bias = std::array::from_ref(bias);
+            self.rows::<S, O, NV, 1>(simd, terms, (c0, i), (bias, w2), &mut out);
         }
         let width = NV * T::lanes::<S>();
         for (o, acc) in out.iter().enumerate() {
@@ -518,20 +528,18 @@ impl<'a, T: Real> FusedOutput<'a, T> {
         }
     }
 
-    /// Hidden rows `i0..i0 + M` at columns `c0..`, added into the output accumulators.
+    /// Hidden rows `i0..i0 + M` at columns `c0..`, with their `bias` and output weights `w2`,
+    /// added into the output accumulators.
     #[inline(always)]
     fn rows<S: pulp::Simd, const O: usize, const NV: usize, const M: usize>(
         &self,
         simd: S,
         terms: &Terms<'a, T>,
-        c0: usize,
-        i0: usize,
+        (c0, i0): (usize, usize),
+        (bias, w2): (&[T; M], [&[T; M]; O]),
         out: &mut [[T::Vector<S>; NV]; O],
     ) {
         let width = NV * T::lanes::<S>();
-        // Fixed-size views taken once, so that the loops below index without bounds checks.
-        let bias: &[T; M] = fixed(&self.bias[i0..]);
-        let w2: [&[T; M]; O] = std::array::from_fn(|o| fixed(&self.w2[o * self.w2_stride + i0..]));
         let mut acc = [[T::splat(simd, T::ZERO); NV]; M];
         for (acc_r, &b) in acc.iter_mut().zip(bias) {
             *acc_r = [T::splat(simd, b); NV];
@@ -551,7 +559,7 @@ impl<'a, T: Real> FusedOutput<'a, T> {
             // A loop rather than `map`, whose closure would not inherit the target features.
             let mut hidden = *acc_r;
             for h in &mut hidden {
-                *h = T::where_positive(simd, *h, *h);
+                *h = T::relu_v(simd, *h);
             }
             for (out_o, w2_o) in out.iter_mut().zip(&w2) {
                 let w = T::splat(simd, w2_o[r]);

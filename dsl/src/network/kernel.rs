@@ -74,6 +74,10 @@ pub(crate) trait Real:
         mask: Self::Vector<S>,
         a: Self::Vector<S>,
     ) -> Self::Vector<S>;
+    /// ReLU lane by lane: `max(a, 0)`, and 0 where `a` is NaN, as
+    /// [`where_positive`](Real::where_positive)`(a, a)` gives, in one instruction instead of
+    /// three (x86's `max` returns its second operand when either is NaN).
+    fn relu_v<S: Simd>(simd: S, a: Self::Vector<S>) -> Self::Vector<S>;
     /// `a` where `mask > 0`, else `b`, lane by lane.
     fn select_positive<S: Simd>(
         simd: S,
@@ -98,7 +102,7 @@ pub(crate) trait Real:
 /// `Real` for a float type, with the names of pulp's vector operations on it.
 macro_rules! impl_real {
     ($t:ty, $v:ident, $lanes:ident, $splat:ident, $fma:ident, $add:ident,
-     $greater:ident, $select:ident, $rotate:ident, $sum:ident, $split:ident, $split_mut:ident,
+     $greater:ident, $select:ident, $max:ident, $rotate:ident, $sum:ident, $split:ident, $split_mut:ident,
      $load_partial:ident, $store_partial:ident) => {
         impl Real for $t {
             const ZERO: $t = 0.0;
@@ -124,6 +128,10 @@ macro_rules! impl_real {
             fn where_positive<S: Simd>(simd: S, mask: S::$v, a: S::$v) -> S::$v {
                 let zero = simd.$splat(0.0);
                 simd.$select(simd.$greater(mask, zero), a, zero)
+            }
+            #[inline(always)]
+            fn relu_v<S: Simd>(simd: S, a: S::$v) -> S::$v {
+                simd.$max(a, simd.$splat(0.0))
             }
             #[inline(always)]
             fn select_positive<S: Simd>(simd: S, mask: S::$v, a: S::$v, b: S::$v) -> S::$v {
@@ -175,6 +183,7 @@ impl_real!(
     add_f64s,
     greater_than_f64s,
     select_f64s,
+    max_f64s,
     rotate_right_f64s,
     reduce_sum_f64s,
     as_simd_f64s,
@@ -191,6 +200,7 @@ impl_real!(
     add_f32s,
     greater_than_f32s,
     select_f32s,
+    max_f32s,
     rotate_right_f32s,
     reduce_sum_f32s,
     as_simd_f32s,
@@ -504,6 +514,59 @@ mod tests {
 
     /// The fused bias + activation pass gives the generic activation of the pre-activation,
     /// and the forward-only variant the same values as the one that keeps derivatives.
+    /// `relu_v` against `where_positive(a, a)` bit for bit on every instruction set, at the
+    /// values where a `max` could differ: NaNs of both signs, both zeros, infinities and
+    /// subnormals.
+    #[test]
+    fn relu_v_is_where_positive_of_itself() {
+        struct Check;
+        impl pulp::WithSimd for Check {
+            type Output = ();
+            fn with_simd<S: Simd>(self, simd: S) {
+                fn run<T: Real, S: Simd>(simd: S, specials: &[f64]) {
+                    let lanes = T::lanes::<S>();
+                    let values: Vec<T> = specials
+                        .iter()
+                        .cycle()
+                        .take(specials.len() * lanes)
+                        .map(|&v| T::from_f64(v))
+                        .collect();
+                    for (i, chunk) in values.chunks_exact(lanes).enumerate() {
+                        // A different lane for each value in turn.
+                        let chunk: Vec<T> = (0..lanes).map(|l| chunk[(l + i) % lanes]).collect();
+                        let v = T::vectors::<S>(&chunk).0[0];
+                        let (mut got, mut want) = (vec![T::ZERO; lanes], vec![T::ZERO; lanes]);
+                        T::vectors_mut::<S>(&mut got).0[0] = T::relu_v(simd, v);
+                        T::vectors_mut::<S>(&mut want).0[0] = T::where_positive(simd, v, v);
+                        for ((g, w), x) in got.iter().zip(&want).zip(&chunk) {
+                            assert!(
+                                g.to_f64().to_bits() == w.to_f64().to_bits(),
+                                "relu_v({x:?}) = {g:?}, where_positive gives {w:?}"
+                            );
+                        }
+                    }
+                }
+                let specials = [
+                    f64::NAN,
+                    -f64::NAN,
+                    0.0,
+                    -0.0,
+                    1.5,
+                    -1.5,
+                    f64::INFINITY,
+                    f64::NEG_INFINITY,
+                    f64::MIN_POSITIVE / 4.0,
+                    -f64::MIN_POSITIVE / 4.0,
+                    1e-40,
+                    -1e-40,
+                ];
+                run::<f64, S>(simd, &specials);
+                run::<f32, S>(simd, &specials);
+            }
+        }
+        crate::network::blocked::tests::on_every_instruction_set(|| Check);
+    }
+
     #[test]
     fn affine_act_matches_the_generic_activation() {
         let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(6);
