@@ -102,8 +102,8 @@ pub(crate) trait Real:
 /// `Real` for a float type, with the names of pulp's vector operations on it.
 macro_rules! impl_real {
     ($t:ty, $v:ident, $lanes:ident, $splat:ident, $fma:ident, $add:ident,
-     $greater:ident, $select:ident, $max:ident, $rotate:ident, $sum:ident, $split:ident, $split_mut:ident,
-     $load_partial:ident, $store_partial:ident) => {
+     $greater:ident, $select:ident, $max:ident, $rotate:ident, $sum:ident, $split:ident,
+     $split_mut:ident, $load_partial:ident, $store_partial:ident) => {
         impl Real for $t {
             const ZERO: $t = 0.0;
             const ONE: $t = 1.0;
@@ -512,8 +512,6 @@ mod tests {
         (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
     }
 
-    /// The fused bias + activation pass gives the generic activation of the pre-activation,
-    /// and the forward-only variant the same values as the one that keeps derivatives.
     /// `relu_v` against `where_positive(a, a)` bit for bit on every instruction set, at the
     /// values where a `max` could differ: NaNs of both signs, both zeros, infinities and
     /// subnormals.
@@ -567,6 +565,8 @@ mod tests {
         crate::network::blocked::tests::on_every_instruction_set(|| Check);
     }
 
+    /// The fused bias + activation pass gives the generic activation of the pre-activation,
+    /// and the forward-only variant the same values as the one that keeps derivatives.
     #[test]
     fn affine_act_matches_the_generic_activation() {
         let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(6);
