@@ -150,7 +150,7 @@ impl<T: Real, const RELU: bool> Finish<T> for Biased<'_, T, RELU> {
         for x in v.iter_mut() {
             *x = T::add_v(simd, *x, b);
             if RELU {
-                *x = T::where_positive(simd, *x, *x);
+                *x = T::relu_v(simd, *x);
             }
         }
     }
@@ -239,7 +239,7 @@ impl<T: Real, const RELU: bool> Finish<T> for Gridded<'_, T, RELU> {
             // The two terms are summed first, as in the scalar form.
             *x = T::add_v(simd, *x, T::add_v(simd, context, d));
             if RELU {
-                *x = T::where_positive(simd, *x, *x);
+                *x = T::relu_v(simd, *x);
             }
         }
     }
@@ -256,11 +256,7 @@ impl<T: Real, const RELU: bool> Finish<T> for Gridded<'_, T, RELU> {
         let context = T::splat(simd, self.context[i * self.stride]);
         let d = T::load_partial(simd, &self.latent[i * n + c0..i * n + end]);
         let v = T::add_v(simd, v, T::add_v(simd, context, d));
-        if RELU {
-            T::where_positive(simd, v, v)
-        } else {
-            v
-        }
+        if RELU { T::relu_v(simd, v) } else { v }
     }
 }
 

@@ -67,8 +67,8 @@ pub(crate) trait Real:
     ) -> Self::Vector<S>;
     /// `a + b` lane by lane.
     fn add_v<S: Simd>(simd: S, a: Self::Vector<S>, b: Self::Vector<S>) -> Self::Vector<S>;
-    /// `a` where `mask > 0`, else 0, lane by lane (ReLU when `mask` is `a`; its adjoint when
-    /// `mask` is the layer's output).
+    /// `a` where `mask > 0`, else 0, lane by lane (ReLU's adjoint when `mask` is the layer's
+    /// output; ReLU itself is [`relu_v`](Real::relu_v)).
     fn where_positive<S: Simd>(
         simd: S,
         mask: Self::Vector<S>,
