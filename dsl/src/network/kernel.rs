@@ -209,7 +209,9 @@ impl_real!(
     partial_store_f32s
 );
 
-/// A matrix operand `A` read in place: row-major, or the transpose of a row-major matrix.
+/// A matrix operand `A` as the caller holds it: row-major, or the transpose of a row-major
+/// matrix (which [`blocked::gemm`](super::blocked::gemm) copies block by block before its
+/// product, so that its loops read it in order).
 #[derive(Clone, Copy, Debug)]
 pub(crate) enum Strided<'a, T = f64> {
     /// Element `(i, p)` at `data[i·ld + p]`.
@@ -223,7 +225,8 @@ impl<'a, T> Strided<'a, T> {
     pub fn rows(data: &'a [T], ld: usize) -> Self {
         Strided::Rows { data, ld }
     }
-    /// The transpose of a row-major matrix with row stride `ld`, read in place.
+    /// The transpose of a row-major matrix with row stride `ld`, without the caller transposing
+    /// it.
     pub fn transposed(data: &'a [T], ld: usize) -> Self {
         Strided::Columns { data, ld }
     }
