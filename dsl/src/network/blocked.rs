@@ -4,7 +4,7 @@
 //! A training step multiplies matrices of a few dozen rows by a few hundred columns (a member's
 //! minibatch × latent samples). At that size copying the operands into panels, as a packing
 //! GEMM does, costs about as much as the product, so these kernels read the operands where they
-//! lie (only a B too large for L1, reused by many row blocks, is copied panel by panel, and the
+//! lie (only a B too large for L2, reused by many row blocks, is copied panel by panel, and the
 //! weight gradient transposes its B a vector of rows at a time, in registers) and keep every
 //! partial sum of a block in registers.
 
@@ -24,9 +24,14 @@ const VECTORS: usize = 4;
 /// its accumulators on the stack in the inner loop; BLIS's 6 × 2 for Haswell fits as well but
 /// ran 3.5 % more instructions per training step.
 const VECTORS_NARROW: usize = 3;
-/// Size of B above which [`gemm`] copies each panel of B to a contiguous buffer (when at least
-/// eight row blocks reuse it): beyond about half of L1, B's rows are far apart.
-const PACK_BYTES: usize = 32 * 1024;
+/// Size of B up to which [`gemm`] runs each row block across all of C's columns, re-reading B
+/// (from L2 once it outgrows L1) for every row block. Above it the columns go in panels, each
+/// copied to a contiguous buffer when at least eight row blocks reuse it, as packing GEMMs do.
+/// Panels cost a block's setup (A's rows, the column loop) once per panel and row block: for
+/// the throwing network's 64 × 18 layer on a batch of 160 (B of 11.5 kB in `f32`) that made the
+/// product 1.4–1.6 × as slow. On a Zen 3 machine (512 kB of L2) row blocks outermost were still
+/// faster with B of 64 and 128 kB, and 1.4–1.5 × as slow with B of 512 kB.
+const ROW_BLOCKS_OUTER_BYTES: usize = 128 * 1024;
 
 /// What [`gemm`] does with each element of `A·B (+ C)`: the elementwise pass that would
 /// otherwise follow the product, applied to each register block's accumulators just before
@@ -414,12 +419,17 @@ impl<T: Real> Product<'_, T> {
                 packed
             }
         };
-        // Panels of columns outermost, so that a panel of B (k × one block) stays in L1 while
-        // every row block of C uses it.
-        let panel = NV * T::lanes::<S>();
+        // Row blocks outermost while B stays in L2 (one panel of all the columns); beyond, panels
+        // of columns outermost, so that a panel of B (k × one block) stays in L1 while every row
+        // block of C uses it.
+        let panel = if k * n * size_of::<T>() <= ROW_BLOCKS_OUTER_BYTES {
+            n
+        } else {
+            NV * T::lanes::<S>()
+        };
         // A tall, wide B spreads a panel over many pages; when enough row blocks reuse it, the
         // panel is first copied to a contiguous buffer, as packing GEMMs do.
-        let pack = m >= 8 * ROWS && k * n * size_of::<T>() > PACK_BYTES;
+        let pack = panel < n && m >= 8 * ROWS;
         let mut packed = Vec::new();
         for c0 in (0..n).step_by(panel) {
             let columns = c0..(c0 + panel).min(n);
@@ -1083,9 +1093,10 @@ pub(super) mod tests {
         Simd::vectorize(simd, product);
     }
 
-    /// Every path of the kernel (whole blocks, single vectors, scalar columns, 1–4 rows),
-    /// plain and transposed `A`, accumulating or not, in both precisions, on every instruction
-    /// set (and so with each register block).
+    /// Every path of the kernel (whole blocks, single vectors, scalar columns, 1–4 rows, row
+    /// blocks outermost and panels of columns, packed or not), plain and transposed `A`,
+    /// accumulating or not, in both precisions, on every instruction set (and so with each
+    /// register block).
     #[test]
     fn gemm_matches_naive() {
         struct Check;
@@ -1103,6 +1114,10 @@ pub(super) mod tests {
                     (3, 129, 17),
                     (6, 40, 0),
                     (37, 300, 40),
+                    // B over `ROW_BLOCKS_OUTER_BYTES` in f64 (not in f32): panels of columns,
+                    // copied for 33 rows, read in place for 9.
+                    (33, 520, 40),
+                    (9, 600, 30),
                 ] {
                     // Row-major with a row stride past k, and transposed with one past m.
                     for (rs, cs) in [(k + 1, 1), (1, m + 1)] {
