@@ -646,7 +646,8 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
 /// With at least [`OUTER_MIN_ROWS`] rows, the columns that fill whole vectors are outer
 /// products: B is transposed a lanes × lanes block at a time in registers, and each element
 /// accumulates from `C` over `p = 0, 1, …` in order with fused multiply–adds, the vectors
-/// running across columns. The remaining columns (all of them, for fewer rows) are dot products,
+/// running across columns (two vectors of columns per block where there are 16 vector
+/// registers, as with AVX2, so that a broadcast of A serves two multiply–adds). The remaining columns (all of them, for fewer rows) are dot products,
 /// sixteen at a time (4 × 4, 8 × 2 for one or two columns, or 2 × 8 and 1 × 16 for the last
 /// rows; twelve with AVX2's 16 vector registers: 4 × 3, 6 × 2, 2 × 6 and 1 × 12): lane `l` sums
 /// the terms `p ≡ l` (mod lanes) in order, the lanes are added in a fixed tree, and the sum is
@@ -711,10 +712,22 @@ impl<T: Real> WithSimd for Dots<'_, T> {
             0
         };
         if wide > 0 {
+            // Two vectors of columns per block where there are 16 vector registers (AVX2), so
+            // that each broadcast of A serves two multiply–adds; with one, broadcasts and
+            // multiply–adds came one for one.
+            let pairs = if T::wide_registers::<S>() {
+                0
+            } else {
+                wide / (2 * lanes)
+            };
+            let width = if pairs > 0 { 2 * lanes } else { lanes };
             let mut panel = Aligned::default();
-            panel.resize(self.k.min(PANEL_ELEMENTS / lanes) * lanes, T::ZERO);
-            for j0 in (0..wide).step_by(lanes) {
-                self.outer_panel(simd, &tree, j0, &mut panel);
+            panel.resize(self.k.min(PANEL_ELEMENTS / width) * width, T::ZERO);
+            for pair in 0..pairs {
+                self.outer_panel::<S, 2>(simd, &tree, pair * 2 * lanes, &mut panel);
+            }
+            for j0 in (pairs * 2 * lanes..wide).step_by(lanes) {
+                self.outer_panel::<S, 1>(simd, &tree, j0, &mut panel);
             }
         }
         if wide == self.n {
@@ -745,54 +758,70 @@ impl<T: Real> WithSimd for Dots<'_, T> {
 }
 
 impl<T: Real> Dots<'_, T> {
-    /// Columns `j0..j0 + lanes` of `C` by outer products, over chunks of the terms whose
+    /// Columns `j0..j0 + NV·lanes` of `C` by outer products, over chunks of the terms whose
     /// transposed B fits the panel buffer.
     #[inline(always)]
-    fn outer_panel<S: Simd>(&mut self, simd: S, tree: &LaneTree<T, S>, j0: usize, panel: &mut [T]) {
+    fn outer_panel<S: Simd, const NV: usize>(
+        &mut self,
+        simd: S,
+        tree: &LaneTree<T, S>,
+        j0: usize,
+        panel: &mut [T],
+    ) {
         let Dots { m, k, b, .. } = *self;
         let lanes = T::lanes::<S>();
-        let chunk = panel.len() / lanes;
+        let width = NV * lanes;
+        let chunk = panel.len() / width;
         for p0 in (0..k).step_by(chunk) {
             let terms = chunk.min(k - p0);
-            // Row `q` of the panel is column `p0 + q` of B's rows `j0..j0 + lanes`.
+            // Row `q` of the panel is column `p0 + q` of B's rows `j0..j0 + NV·lanes`.
             let whole = terms / lanes * lanes;
             for q0 in (0..whole).step_by(lanes) {
-                let mut v = [T::splat(simd, T::ZERO); DOTS];
-                for (r, v) in v.iter_mut().enumerate().take(lanes) {
-                    let start = (j0 + r) * k + p0 + q0;
-                    *v = T::vectors::<S>(&b[start..start + lanes]).0[0];
+                for block in 0..NV {
+                    let mut v = [T::splat(simd, T::ZERO); DOTS];
+                    for (r, v) in v.iter_mut().enumerate().take(lanes) {
+                        let start = (j0 + block * lanes + r) * k + p0 + q0;
+                        *v = T::vectors::<S>(&b[start..start + lanes]).0[0];
+                    }
+                    tree.transpose(simd, &mut v);
+                    for (q, v) in v.iter().enumerate().take(lanes) {
+                        let start = (q0 + q) * width + block * lanes;
+                        T::vectors_mut::<S>(&mut panel[start..start + lanes]).0[0] = *v;
+                    }
                 }
-                tree.transpose(simd, &mut v);
-                let (rows, _) = T::vectors_mut::<S>(&mut panel[q0 * lanes..(q0 + lanes) * lanes]);
-                rows.copy_from_slice(&v[..lanes]);
             }
             for q in whole..terms {
-                for r in 0..lanes {
-                    panel[q * lanes + r] = b[(j0 + r) * k + p0 + q];
+                for r in 0..width {
+                    panel[q * width + r] = b[(j0 + r) * k + p0 + q];
                 }
             }
-            let panel = &panel[..terms * lanes];
+            let panel = &panel[..terms * width];
             let wide_registers = T::wide_registers::<S>();
             let mut i0 = 0;
             while i0 < m {
                 // At most twelve accumulators with 16 vector registers (AVX2), where sixteen
                 // spilled to the stack in the inner loop.
-                i0 += match m - i0 {
-                    16.. if wide_registers => self.outer_rows::<S, 16>(simd, i0, j0, p0, panel),
-                    12.. if !wide_registers => self.outer_rows::<S, 12>(simd, i0, j0, p0, panel),
-                    8.. => self.outer_rows::<S, 8>(simd, i0, j0, p0, panel),
-                    4.. => self.outer_rows::<S, 4>(simd, i0, j0, p0, panel),
-                    2.. => self.outer_rows::<S, 2>(simd, i0, j0, p0, panel),
-                    _ => self.outer_rows::<S, 1>(simd, i0, j0, p0, panel),
+                i0 += match (m - i0, NV) {
+                    (16.., 1) if wide_registers => {
+                        self.outer_rows::<S, 16, NV>(simd, i0, j0, p0, panel)
+                    }
+                    (12.., 1) if !wide_registers => {
+                        self.outer_rows::<S, 12, NV>(simd, i0, j0, p0, panel)
+                    }
+                    (6.., 2) => self.outer_rows::<S, 6, NV>(simd, i0, j0, p0, panel),
+                    (8.., 1) => self.outer_rows::<S, 8, NV>(simd, i0, j0, p0, panel),
+                    (4.., _) => self.outer_rows::<S, 4, NV>(simd, i0, j0, p0, panel),
+                    (2.., _) => self.outer_rows::<S, 2, NV>(simd, i0, j0, p0, panel),
+                    _ => self.outer_rows::<S, 1, NV>(simd, i0, j0, p0, panel),
                 };
             }
         }
     }
 
-    /// Rows `i0..i0 + R` of the panel's columns `j0..j0 + lanes`, accumulated over its terms
+    /// Rows `i0..i0 + R` of the panel's columns `j0..j0 + NV·lanes`, accumulated over its terms
     /// `p0..`; returns `R`.
     #[inline(always)]
-    fn outer_rows<S: Simd, const R: usize>(
+    fn outer_rows<S: Simd, const R: usize, const NV: usize>(
         &mut self,
         simd: S,
         i0: usize,
@@ -801,26 +830,32 @@ impl<T: Real> Dots<'_, T> {
         panel: &[T],
     ) -> usize {
         let Dots { k, a, ldc, .. } = *self;
-        let lanes = T::lanes::<S>();
-        let mut acc = [T::splat(simd, T::ZERO); R];
-        for (i, v) in acc.iter_mut().enumerate() {
+        let width = NV * T::lanes::<S>();
+        let mut acc = [[T::splat(simd, T::ZERO); NV]; R];
+        for (i, acc_i) in acc.iter_mut().enumerate() {
             let start = (i0 + i) * ldc + j0;
-            *v = T::vectors::<S>(&self.c[start..start + lanes]).0[0];
+            let (v, _) = T::vectors::<S>(&self.c[start..start + width]);
+            *acc_i = *<&[T::Vector<S>; NV]>::try_from(v).expect("NV vectors");
         }
         let (columns, _) = T::vectors::<S>(panel);
+        let (columns, _) = columns.as_chunks::<NV>();
         let terms = columns.len();
         let a_rows: [&[T]; R] = std::array::from_fn(|i| {
             let start = (i0 + i) * k + p0;
             &a[start..start + terms]
         });
-        for (q, &x) in columns.iter().enumerate() {
-            for (v, row) in acc.iter_mut().zip(&a_rows) {
-                *v = T::fma(simd, T::splat(simd, row[q]), x, *v);
+        for (q, x) in columns.iter().enumerate() {
+            for (acc_i, row) in acc.iter_mut().zip(&a_rows) {
+                let w = T::splat(simd, row[q]);
+                for (v, &x) in acc_i.iter_mut().zip(x) {
+                    *v = T::fma(simd, w, x, *v);
+                }
             }
         }
-        for (i, v) in acc.iter().enumerate() {
+        for (i, acc_i) in acc.iter().enumerate() {
             let start = (i0 + i) * ldc + j0;
-            T::vectors_mut::<S>(&mut self.c[start..start + lanes]).0[0] = *v;
+            let (v, _) = T::vectors_mut::<S>(&mut self.c[start..start + width]);
+            *<&mut [T::Vector<S>; NV]>::try_from(v).expect("NV vectors") = *acc_i;
         }
         R
     }
