@@ -647,12 +647,12 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
 /// products: B is transposed a lanes × lanes block at a time in registers, and each element
 /// accumulates from `C` over `p = 0, 1, …` in order with fused multiply–adds, the vectors
 /// running across columns (two vectors of columns per block where there are 16 vector
-/// registers, as with AVX2, so that a broadcast of A serves two multiply–adds). The remaining columns (all of them, for fewer rows) are dot products,
-/// sixteen at a time (4 × 4, 8 × 2 for one or two columns, or 2 × 8 and 1 × 16 for the last
-/// rows; twelve with AVX2's 16 vector registers: 4 × 3, 6 × 2, 2 × 6 and 1 × 12): lane `l` sums
-/// the terms `p ≡ l` (mod lanes) in order, the lanes are added in a fixed tree, and the sum is
-/// added to `C`. Results are deterministic on a machine but may differ in rounding between
-/// vector widths.
+/// registers, as with AVX2, so that a broadcast of A serves two multiply–adds). The remaining
+/// columns (all of them, for fewer rows) are dot products, sixteen at a time (4 × 4, 8 × 2 for
+/// one or two columns, or 2 × 8 and 1 × 16 for the last rows; twelve with AVX2's 16 vector
+/// registers: 4 × 3, 6 × 2, 2 × 6 and 1 × 12): lane `l` sums the terms `p ≡ l` (mod lanes) in
+/// order, the lanes are added in a fixed tree, and the sum is added to `C`. Results are
+/// deterministic on a machine but may differ in rounding between vector widths.
 pub(crate) fn gemm_abt<T: Real>(
     m: usize,
     n: usize,
