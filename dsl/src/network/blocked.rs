@@ -695,8 +695,8 @@ const DOTS: usize = 16;
 /// reductions they replace.
 const OUTER_MIN_ROWS: usize = 8;
 
-/// Most elements of the buffer (one per call) holding a transposed panel of B, a vector of
-/// columns by as many terms as fit: 16 KiB of `f32`, within L1 beside A's rows.
+/// Most elements of the buffer (one per call) holding a transposed panel of B, one or two
+/// vectors of columns by as many terms as fit: 16 KiB of `f32`, within L1 beside A's rows.
 const PANEL_ELEMENTS: usize = 4096;
 
 impl<T: Real> WithSimd for Dots<'_, T> {
