@@ -32,6 +32,9 @@ const VECTORS_NARROW: usize = 3;
 /// product 1.4–1.6 × as slow. On a Zen 3 machine (512 kB of L2) row blocks outermost were still
 /// faster with B of 64 and 128 kB, and 1.4–1.5 × as slow with B of 512 kB.
 const ROW_BLOCKS_OUTER_BYTES: usize = 128 * 1024;
+/// Inner dimensions up to which [`gemm`] keeps B's rows of a column block in registers and
+/// computes C a row at a time under them ([`Product::b_in_registers`]).
+const B_IN_REGISTERS_MAX_K: usize = 4;
 
 /// What [`gemm`] does with each element of `A·B (+ C)`: the elementwise pass that would
 /// otherwise follow the product, applied to each register block's accumulators just before
@@ -317,7 +320,7 @@ pub(crate) fn gemm<T: Real>(
     }
     let b = &b[..k * n];
     assert!(a.holds(m, k), "blocked::gemm: A shorter than {m} × {k}");
-    Arch::new().dispatch(Product {
+    let product = Product {
         m,
         n,
         k,
@@ -326,7 +329,14 @@ pub(crate) fn gemm<T: Real>(
         c,
         accumulate,
         epilogue,
-    });
+    };
+    // Two kernels, each compiled in its own function: inlined into one, the row blocks'
+    // loops ran 1.1–1.4 × the instructions.
+    if k <= B_IN_REGISTERS_MAX_K {
+        Arch::new().dispatch(FewTerms(product));
+    } else {
+        Arch::new().dispatch(product);
+    }
 }
 
 struct Product<'a, T> {
@@ -340,22 +350,87 @@ struct Product<'a, T> {
     epilogue: Epilogue<'a, T>,
 }
 
+/// A [`Product`] of at most [`B_IN_REGISTERS_MAX_K`] terms, run by
+/// [`b_in_registers`](Product::b_in_registers).
+struct FewTerms<'a, T>(Product<'a, T>);
+
+/// How a [`Product`] runs once its epilogue is resolved to a [`Finish`].
+trait Kernel {
+    fn run<T: Real, S: Simd, F: Finish<T>>(product: Product<'_, T>, simd: S, finish: F);
+}
+
+/// Register blocks of [`ROWS`] rows ([`Product::run_by`]).
+struct RowBlocks;
+
+impl Kernel for RowBlocks {
+    #[inline(always)]
+    fn run<T: Real, S: Simd, F: Finish<T>>(product: Product<'_, T>, simd: S, finish: F) {
+        if T::wide_registers::<S>() {
+            product.run_by::<S, F, VECTORS>(simd, finish);
+        } else {
+            product.run_by::<S, F, VECTORS_NARROW>(simd, finish);
+        }
+    }
+}
+
+/// B's rows in registers ([`Product::b_in_registers`]).
+struct BInRegisters;
+
+impl Kernel for BInRegisters {
+    #[inline(always)]
+    fn run<T: Real, S: Simd, F: Finish<T>>(product: Product<'_, T>, simd: S, finish: F) {
+        // With AVX2's 16 registers, three or four rows of B take two vectors of columns each.
+        let wide = T::wide_registers::<S>();
+        match product.k {
+            1 if wide => product.b_in_registers::<S, F, 1, VECTORS>(simd, finish),
+            1 => product.b_in_registers::<S, F, 1, VECTORS_NARROW>(simd, finish),
+            2 if wide => product.b_in_registers::<S, F, 2, VECTORS>(simd, finish),
+            2 => product.b_in_registers::<S, F, 2, VECTORS_NARROW>(simd, finish),
+            3 if wide => product.b_in_registers::<S, F, 3, VECTORS>(simd, finish),
+            3 => product.b_in_registers::<S, F, 3, 2>(simd, finish),
+            4 if wide => product.b_in_registers::<S, F, 4, VECTORS>(simd, finish),
+            4 => product.b_in_registers::<S, F, 4, 2>(simd, finish),
+            k => unreachable!("FewTerms of {k} terms"),
+        }
+    }
+}
+
 impl<T: Real> WithSimd for Product<'_, T> {
     type Output = ();
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
+        self.finished::<RowBlocks, S>(simd);
+    }
+}
+
+impl<T: Real> WithSimd for FewTerms<'_, T> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        self.0.finished::<BInRegisters, S>(simd);
+    }
+}
+
+impl<T: Real> Product<'_, T> {
+    /// Runs the product by `By` with its epilogue resolved.
+    #[inline(always)]
+    fn finished<By: Kernel, S: Simd>(self, simd: S) {
         match self.epilogue {
-            Epilogue::Store => self.run(simd, Stored),
-            Epilogue::Bias { bias, relu: false } => self.run(simd, Biased::<T, false> { bias }),
-            Epilogue::Bias { bias, relu: true } => self.run(simd, Biased::<T, true> { bias }),
-            Epilogue::PositiveMask { mask, rows } => self.run(simd, Masked { mask, rows }),
+            Epilogue::Store => By::run(self, simd, Stored),
+            Epilogue::Bias { bias, relu: false } => {
+                By::run(self, simd, Biased::<T, false> { bias })
+            }
+            Epilogue::Bias { bias, relu: true } => By::run(self, simd, Biased::<T, true> { bias }),
+            Epilogue::PositiveMask { mask, rows } => By::run(self, simd, Masked { mask, rows }),
             Epilogue::Grid {
                 context,
                 stride,
                 latent,
                 relu: true,
-            } => self.run(
+            } => By::run(
+                self,
                 simd,
                 Gridded::<T, true> {
                     context,
@@ -368,7 +443,8 @@ impl<T: Real> WithSimd for Product<'_, T> {
                 stride,
                 latent,
                 relu: false,
-            } => self.run(
+            } => By::run(
+                self,
                 simd,
                 Gridded::<T, false> {
                     context,
@@ -376,17 +452,6 @@ impl<T: Real> WithSimd for Product<'_, T> {
                     latent,
                 },
             ),
-        }
-    }
-}
-
-impl<T: Real> Product<'_, T> {
-    #[inline(always)]
-    fn run<S: Simd, F: Finish<T>>(self, simd: S, finish: F) {
-        if T::wide_registers::<S>() {
-            self.run_by::<S, F, VECTORS>(simd, finish);
-        } else {
-            self.run_by::<S, F, VECTORS_NARROW>(simd, finish);
         }
     }
 
@@ -466,6 +531,163 @@ impl<T: Real> Product<'_, T> {
                     _ => rows.run::<S, ROWS, NV>(simd, a, columns, c_rows),
                 }
             }
+        }
+    }
+}
+
+impl<T: Real> Product<'_, T> {
+    /// The product with `K = k`, a block of `NB` vectors of columns at a time: the block's `K`
+    /// rows of B are loaded once and every row of C is computed under them, each element
+    /// summed over `p` in order as in the register blocks. With so few terms a register
+    /// block's setup (A's rows, B's rows, the loop over `p`) cost more than its multiply–adds:
+    /// in `f32` on a Zen 3 machine the throwing network's 66 × 160 adjoint over two terms took
+    /// 31.3 k instructions and 2.1–2.5 µs in register blocks (its `f32` floor is 0.45 µs), and
+    /// takes 20.1 k and 1.4–1.6 µs this way, the rest going on its 42 kB of mask and of C,
+    /// beyond L1; the 16 × 160 first layer over four terms, 0.6–0.7 against 0.4 µs.
+    #[inline(always)]
+    fn b_in_registers<S: Simd, F: Finish<T>, const K: usize, const NB: usize>(
+        self,
+        simd: S,
+        finish: F,
+    ) {
+        let m = self.m;
+        // A's `K` elements of row `i`, through slices whose bounds are checked here.
+        match self.a {
+            Strided::Rows { data, ld } => {
+                self.b_in_registers_with::<S, F, K, NB>(simd, finish, |i| {
+                    let row = &data[i * ld..][..K];
+                    std::array::from_fn(|p| row[p])
+                })
+            }
+            Strided::Columns { data, ld } => {
+                let columns: [&[T]; K] = std::array::from_fn(|p| &data[p * ld..][..m]);
+                self.b_in_registers_with::<S, F, K, NB>(simd, finish, |i| {
+                    std::array::from_fn(|p| columns[p][i])
+                })
+            }
+        }
+    }
+
+    /// [`b_in_registers`](Product::b_in_registers) with `a_at(i)` row `i`'s elements of A.
+    #[inline(always)]
+    fn b_in_registers_with<S: Simd, F: Finish<T>, const K: usize, const NB: usize>(
+        self,
+        simd: S,
+        finish: F,
+        a_at: impl Fn(usize) -> [T; K] + Copy,
+    ) {
+        let lanes = T::lanes::<S>();
+        let (n, mut c0) = (self.n, 0);
+        let Product {
+            m,
+            b,
+            c,
+            accumulate,
+            ..
+        } = self;
+        let columns = ColumnsOfB {
+            m,
+            n,
+            b,
+            accumulate,
+            finish,
+        };
+        while c0 + NB * lanes <= n {
+            columns.vectors::<S, K, NB>(simd, c0, c, a_at);
+            c0 += NB * lanes;
+        }
+        if NB > 2 && c0 + 2 * lanes <= n {
+            columns.vectors::<S, K, 2>(simd, c0, c, a_at);
+            c0 += 2 * lanes;
+        }
+        if NB > 1 && c0 + lanes <= n {
+            columns.vectors::<S, K, 1>(simd, c0, c, a_at);
+            c0 += lanes;
+        }
+        if c0 < n {
+            columns.partial::<S, K>(simd, c0, c, a_at);
+        }
+    }
+}
+
+/// A column block of a [`Product`] with few terms, its rows of B held in registers.
+#[derive(Clone, Copy)]
+struct ColumnsOfB<'a, T, F> {
+    m: usize,
+    n: usize,
+    b: &'a [T],
+    accumulate: bool,
+    finish: F,
+}
+
+impl<T: Real, F: Finish<T>> ColumnsOfB<'_, T, F> {
+    /// Columns `c0..c0 + NV·lanes` of every row of C.
+    #[inline(always)]
+    fn vectors<S: Simd, const K: usize, const NV: usize>(
+        self,
+        simd: S,
+        c0: usize,
+        c: &mut [T],
+        a_at: impl Fn(usize) -> [T; K],
+    ) {
+        let ColumnsOfB {
+            m,
+            n,
+            b,
+            accumulate,
+            finish,
+        } = self;
+        let width = NV * T::lanes::<S>();
+        let rows_of_b: [[T::Vector<S>; NV]; K] = std::array::from_fn(|p| {
+            let (row, _) = T::vectors::<S>(&b[p * n + c0..p * n + c0 + width]);
+            *<&[T::Vector<S>; NV]>::try_from(row).expect("NV vectors")
+        });
+        let zero = T::splat(simd, T::ZERO);
+        for i in 0..m {
+            let (v, _) = T::vectors_mut::<S>(&mut c[i * n + c0..i * n + c0 + width]);
+            let v: &mut [T::Vector<S>; NV] = v.try_into().expect("NV vectors");
+            let mut acc = if accumulate { *v } else { [zero; NV] };
+            for (&a_ip, row) in a_at(i).iter().zip(&rows_of_b) {
+                let w = T::splat(simd, a_ip);
+                for (x, &y) in acc.iter_mut().zip(row) {
+                    *x = T::fma(simd, w, y, *x);
+                }
+            }
+            finish.vectors::<S, NV>(simd, n, i, c0, &mut acc);
+            *v = acc;
+        }
+    }
+
+    /// The last columns `c0..` (fewer than a vector) of every row of C, in partial vectors.
+    #[inline(always)]
+    fn partial<S: Simd, const K: usize>(
+        self,
+        simd: S,
+        c0: usize,
+        c: &mut [T],
+        a_at: impl Fn(usize) -> [T; K],
+    ) {
+        let ColumnsOfB {
+            m,
+            n,
+            b,
+            accumulate,
+            finish,
+        } = self;
+        let rows_of_b: [T::Vector<S>; K] =
+            std::array::from_fn(|p| T::load_partial(simd, &b[p * n + c0..(p + 1) * n]));
+        for i in 0..m {
+            let row = &mut c[i * n + c0..(i + 1) * n];
+            let mut acc = if accumulate {
+                T::load_partial(simd, row)
+            } else {
+                T::splat(simd, T::ZERO)
+            };
+            for (&a_ip, &y) in a_at(i).iter().zip(&rows_of_b) {
+                acc = T::fma(simd, T::splat(simd, a_ip), y, acc);
+            }
+            let acc = finish.partial(simd, n, i, c0, n, acc);
+            T::store_partial(simd, row, acc);
         }
     }
 }
@@ -1125,11 +1347,16 @@ pub(super) mod tests {
             accumulate,
             epilogue: Epilogue::Store,
         };
-        Simd::vectorize(simd, product);
+        if k <= B_IN_REGISTERS_MAX_K {
+            Simd::vectorize(simd, FewTerms(product));
+        } else {
+            Simd::vectorize(simd, product);
+        }
     }
 
-    /// Every path of the kernel (whole blocks, single vectors, scalar columns, 1–4 rows, row
-    /// blocks outermost and panels of columns, packed or not), plain and transposed `A`,
+    /// Every path of the kernels (B's rows in registers for one to four terms; whole blocks,
+    /// single vectors, scalar columns, 1–4 rows, row blocks outermost and panels of columns,
+    /// packed or not), plain and transposed `A`,
     /// accumulating or not, in both precisions, on every instruction set (and so with each
     /// register block).
     #[test]
@@ -1141,6 +1368,13 @@ pub(super) mod tests {
                 let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(11);
                 for &(m, n, k) in &[
                     (1, 1, 1),
+                    // B's rows in registers: one to four terms, whole blocks, pairs, single
+                    // vectors and partial ones.
+                    (66, 160, 2),
+                    (16, 160, 4),
+                    (3, 45, 1),
+                    (9, 61, 3),
+                    (5, 7, 4),
                     (64, 160, 18),
                     (18, 160, 64),
                     (2, 160, 66),
@@ -1197,24 +1431,26 @@ pub(super) mod tests {
     #[test]
     fn gemm_sums_in_order_with_fused_multiply_adds() {
         let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(12);
-        let (m, n, k) = (3, 70, 9);
-        let a = rand_vec(&mut rng, m * k);
-        let b = rand_vec(&mut rng, k * n);
-        let mut c = vec![0.0; m * n];
-        gemm(
-            m,
-            n,
-            k,
-            Strided::rows(&a, k),
-            &b,
-            &mut c,
-            false,
-            Epilogue::Store,
-        );
-        for i in 0..m {
-            for j in 0..n {
-                let want = (0..k).fold(0.0, |s, p| a[i * k + p].mul_add(b[p * n + j], s));
-                assert_eq!(c[i * n + j].to_bits(), want.to_bits());
+        // Register blocks (9 terms) and B's rows in registers (2 terms).
+        for (m, n, k) in [(3, 70, 9), (5, 70, 2)] {
+            let a = rand_vec(&mut rng, m * k);
+            let b = rand_vec(&mut rng, k * n);
+            let mut c = vec![0.0; m * n];
+            gemm(
+                m,
+                n,
+                k,
+                Strided::rows(&a, k),
+                &b,
+                &mut c,
+                false,
+                Epilogue::Store,
+            );
+            for i in 0..m {
+                for j in 0..n {
+                    let want = (0..k).fold(0.0, |s, p| a[i * k + p].mul_add(b[p * n + j], s));
+                    assert_eq!(c[i * n + j].to_bits(), want.to_bits());
+                }
             }
         }
     }
@@ -1225,49 +1461,52 @@ pub(super) mod tests {
     fn epilogues_equal_the_separate_pass() {
         fn check<T: Real>(to: impl Fn(f64) -> T) {
             let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(14);
-            let (m, n, k) = (7, 150, 5);
-            let conv = |v: Vec<f64>| v.into_iter().map(&to).collect::<Vec<T>>();
-            let a = conv(rand_vec(&mut rng, m * k));
-            let b = conv(rand_vec(&mut rng, k * n));
-            let bias = conv(rand_vec(&mut rng, m));
-            let mask = conv(rand_vec(&mut rng, m * n));
-            let a = Strided::rows(&a, k);
-            let mut plain = vec![T::ZERO; m * n];
-            gemm(m, n, k, a, &b, &mut plain, false, Epilogue::Store);
-            let relu_if = |relu: bool, pre: T| if !relu || pre > T::ZERO { pre } else { T::ZERO };
-            let same = |got: &[T], want: &dyn Fn(usize) -> T, what: &str| {
-                for (i, g) in got.iter().enumerate() {
-                    assert_eq!(
-                        g.to_f64().to_bits(),
-                        want(i).to_f64().to_bits(),
-                        "{what} at {i}"
-                    );
-                }
-            };
-            for relu in [false, true] {
-                let mut c = vec![T::ZERO; m * n];
-                let epilogue = Epilogue::Bias { bias: &bias, relu };
-                gemm(m, n, k, a, &b, &mut c, false, epilogue);
-                same(&c, &|i| relu_if(relu, plain[i] + bias[i / n]), "bias");
-                let context = conv(rand_vec(&mut rng, 3 * m));
-                let latent = conv(rand_vec(&mut rng, m * n));
-                let grid = Epilogue::Grid {
-                    context: &context[1..],
-                    stride: 3,
-                    latent: &latent,
-                    relu,
+            // Register blocks (5 terms) and B's rows in registers (3 terms).
+            for (m, n, k) in [(7, 150, 5), (7, 150, 3)] {
+                let conv = |v: Vec<f64>| v.into_iter().map(&to).collect::<Vec<T>>();
+                let a = conv(rand_vec(&mut rng, m * k));
+                let b = conv(rand_vec(&mut rng, k * n));
+                let bias = conv(rand_vec(&mut rng, m));
+                let mask = conv(rand_vec(&mut rng, m * n));
+                let a = Strided::rows(&a, k);
+                let mut plain = vec![T::ZERO; m * n];
+                gemm(m, n, k, a, &b, &mut plain, false, Epilogue::Store);
+                let relu_if =
+                    |relu: bool, pre: T| if !relu || pre > T::ZERO { pre } else { T::ZERO };
+                let same = |got: &[T], want: &dyn Fn(usize) -> T, what: &str| {
+                    for (i, g) in got.iter().enumerate() {
+                        assert_eq!(
+                            g.to_f64().to_bits(),
+                            want(i).to_f64().to_bits(),
+                            "{what} at {i}"
+                        );
+                    }
                 };
-                gemm(m, n, k, a, &b, &mut c, false, grid);
-                let want =
-                    |i: usize| relu_if(relu, plain[i] + (context[1 + 3 * (i / n)] + latent[i]));
-                same(&c, &want, "grid");
+                for relu in [false, true] {
+                    let mut c = vec![T::ZERO; m * n];
+                    let epilogue = Epilogue::Bias { bias: &bias, relu };
+                    gemm(m, n, k, a, &b, &mut c, false, epilogue);
+                    same(&c, &|i| relu_if(relu, plain[i] + bias[i / n]), "bias");
+                    let context = conv(rand_vec(&mut rng, 3 * m));
+                    let latent = conv(rand_vec(&mut rng, m * n));
+                    let grid = Epilogue::Grid {
+                        context: &context[1..],
+                        stride: 3,
+                        latent: &latent,
+                        relu,
+                    };
+                    gemm(m, n, k, a, &b, &mut c, false, grid);
+                    let want =
+                        |i: usize| relu_if(relu, plain[i] + (context[1 + 3 * (i / n)] + latent[i]));
+                    same(&c, &want, "grid");
+                }
+                let rows = 5;
+                let mut c = vec![T::ZERO; m * n];
+                let epilogue = Epilogue::PositiveMask { mask: &mask, rows };
+                gemm(m, n, k, a, &b, &mut c, false, epilogue);
+                let keep = |i: usize| i / n >= rows || mask[i] > T::ZERO;
+                same(&c, &|i| if keep(i) { plain[i] } else { T::ZERO }, "mask");
             }
-            let rows = 5;
-            let mut c = vec![T::ZERO; m * n];
-            let epilogue = Epilogue::PositiveMask { mask: &mask, rows };
-            gemm(m, n, k, a, &b, &mut c, false, epilogue);
-            let keep = |i: usize| i / n >= rows || mask[i] > T::ZERO;
-            same(&c, &|i| if keep(i) { plain[i] } else { T::ZERO }, "mask");
         }
         check(|x| x);
         check(|x| x as f32);
