@@ -20,6 +20,17 @@ pub(crate) struct Aligned<T> {
     len: usize,
 }
 
+impl<T> Aligned<T> {
+    /// An empty buffer, without an allocation.
+    pub const fn new() -> Self {
+        Aligned {
+            buf: Vec::new(),
+            start: 0,
+            len: 0,
+        }
+    }
+}
+
 impl<T: Copy + Default> Aligned<T> {
     /// Slack elements, enough to reach an aligned element from any element-aligned start.
     const SLACK: usize = ALIGN / size_of::<T>();

@@ -11,6 +11,8 @@
 use super::aligned::Aligned;
 use super::kernel::{Real, Strided};
 use pulp::{Arch, Simd, WithSimd};
+use std::any::Any;
+use std::cell::Cell;
 use std::ops::Range;
 
 /// Rows of `C` one register block of [`gemm`] holds.
@@ -478,7 +480,13 @@ impl<T: Real> Product<'_, T> {
                 for i0 in (0..m).step_by(ROWS) {
                     let rows = ROWS.min(m - i0);
                     for p in 0..k {
-                        packed.extend_from_slice(&data[p * ld + i0..p * ld + i0 + rows]);
+                        let elements = &data[p * ld + i0..p * ld + i0 + rows];
+                        // A whole block's elements as an array, so that they are copied in
+                        // registers: a slice of run-time length is copied by a call to memmove.
+                        match <&[T; ROWS]>::try_from(elements) {
+                            Ok(whole) => packed.extend_from_slice(whole),
+                            Err(_) => packed.extend_from_slice(elements),
+                        }
                     }
                 }
                 packed
@@ -917,9 +925,43 @@ const DOTS: usize = 16;
 /// reductions they replace.
 const OUTER_MIN_ROWS: usize = 8;
 
-/// Most elements of the buffer (one per call) holding a transposed panel of B, one or two
-/// vectors of columns by as many terms as fit: 16 KiB of `f32`, within L1 beside A's rows.
+/// Most elements of the buffer holding a transposed panel of B, one or two vectors of columns
+/// by as many terms as fit: 16 KiB of `f32`, within L1 beside A's rows.
 const PANEL_ELEMENTS: usize = 4096;
+
+thread_local! {
+    // One panel buffer per thread and precision, reused from call to call: allocated and
+    // zeroed at every call (a panel is overwritten before it is read), it took 2.4 % of a
+    // training step's instructions.
+    static PANEL_F32: Cell<Aligned<f32>> = const { Cell::new(Aligned::new()) };
+    static PANEL_F64: Cell<Aligned<f64>> = const { Cell::new(Aligned::new()) };
+}
+
+/// This thread's panel buffer in `T` (empty on first use, or while a caller holds it), its
+/// contents unspecified; give it back with [`keep_panel`]. A function rather than a closure
+/// around the caller's loops, which would be compiled without the instruction set's target
+/// features.
+fn take_panel<T: Real>() -> Aligned<T> {
+    let mut panel: Option<Aligned<T>> = None;
+    let slot: &mut dyn Any = &mut panel;
+    if let Some(slot) = slot.downcast_mut::<Option<Aligned<f32>>>() {
+        *slot = Some(PANEL_F32.take());
+    } else if let Some(slot) = slot.downcast_mut::<Option<Aligned<f64>>>() {
+        *slot = Some(PANEL_F64.take());
+    }
+    panel.unwrap_or_default()
+}
+
+/// Returns a buffer from [`take_panel`] for the next call on this thread.
+fn keep_panel<T: Real>(panel: Aligned<T>) {
+    let mut panel = Some(panel);
+    let slot: &mut dyn Any = &mut panel;
+    if let Some(slot) = slot.downcast_mut::<Option<Aligned<f32>>>() {
+        PANEL_F32.set(slot.take().unwrap_or_default());
+    } else if let Some(slot) = slot.downcast_mut::<Option<Aligned<f64>>>() {
+        PANEL_F64.set(slot.take().unwrap_or_default());
+    }
+}
 
 impl<T: Real> WithSimd for Dots<'_, T> {
     type Output = ();
@@ -943,14 +985,15 @@ impl<T: Real> WithSimd for Dots<'_, T> {
                 wide / (2 * lanes)
             };
             let width = if pairs > 0 { 2 * lanes } else { lanes };
-            let mut panel = Aligned::default();
-            panel.resize(self.k.min(PANEL_ELEMENTS / width) * width, T::ZERO);
+            let mut panel = take_panel::<T>();
+            panel.resize_for_overwrite(self.k.min(PANEL_ELEMENTS / width) * width);
             for pair in 0..pairs {
                 self.outer_panel::<S, 2>(simd, &tree, pair * 2 * lanes, &mut panel);
             }
             for j0 in (pairs * 2 * lanes..wide).step_by(lanes) {
                 self.outer_panel::<S, 1>(simd, &tree, j0, &mut panel);
             }
+            keep_panel(panel);
         }
         if wide == self.n {
             return;
@@ -1764,6 +1807,17 @@ pub(super) mod tests {
         }
     }
 
+    /// Fills this thread's panel buffers with NaN, so that a product reading an element of its
+    /// panel that it did not write gives NaN.
+    fn poison_panels() {
+        let mut f32s = Aligned::new();
+        f32s.resize(PANEL_ELEMENTS, f32::NAN);
+        keep_panel(f32s);
+        let mut f64s = Aligned::new();
+        f64s.resize(PANEL_ELEMENTS, f64::NAN);
+        keep_panel(f64s);
+    }
+
     /// `gemm_abt` through one instruction set (the function itself takes the best).
     fn gemm_abt_with<T: Real, S: Simd>(
         simd: S,
@@ -1816,6 +1870,7 @@ pub(super) mod tests {
                     let b = rand_vec(&mut rng, n * k);
                     let c0 = rand_vec(&mut rng, m * ldc);
                     let mut c = c0.clone();
+                    poison_panels();
                     gemm_abt_with(simd, m, n, k, &a, &b, &mut c, ldc);
                     let mut c32 = to_f32(&c0);
                     gemm_abt_with(simd, m, n, k, &to_f32(&a), &to_f32(&b), &mut c32, ldc);
