@@ -1263,9 +1263,8 @@ impl<T: Real, S: Simd> LaneTree<T, S> {
         level: usize,
         v: &[T::Vector<S>],
     ) -> [T::Vector<S>; H] {
-        let mut merged = [v[0]; H];
         #[cfg(target_arch = "x86_64")]
-        if avx2_f32::merge(simd, level, v, &mut merged) {
+        if let Some(merged) = avx2_f32::merge(simd, level, v) {
             return merged;
         }
         self.merge_by_rotations(simd, level, v)
@@ -1418,22 +1417,17 @@ mod avx2_f32 {
     }
 
     /// [`LaneTree::merge`](super::LaneTree::merge) at `level` (half-span `4 >> level`) of
-    /// `v`'s pairs into `merged` when `S` is AVX2 and `V` its `f32` vector; returns whether
-    /// it did. Lane `j` of a merged pair `(x, y)` is `x[j] + x[j + h]` where `j mod 2h < h`,
-    /// else `y[j − h] + y[j]`.
+    /// `v`'s pairs when `S` is AVX2 and `V` its `f32` vector, else `None`. Lane `j` of a
+    /// merged pair `(x, y)` is `x[j] + x[j + h]` where `j mod 2h < h`, else `y[j − h] + y[j]`.
     #[inline(always)]
     pub(super) fn merge<S: 'static, V: 'static + Copy, const H: usize>(
         simd: S,
         level: usize,
         v: &[V],
-        merged: &mut [V; H],
-    ) -> bool {
-        let (Some(simd), Some(merged)) = (
-            v3(&simd),
-            (merged as &mut dyn Any).downcast_mut::<[f32x8; H]>(),
-        ) else {
-            return false;
-        };
+    ) -> Option<[V; H]> {
+        let simd = v3(&simd)?;
+        let mut result = [v[0]; H];
+        let merged = (&mut result as &mut dyn Any).downcast_mut::<[f32x8; H]>()?;
         let avx = simd.avx;
         // A loop, not `array::from_fn`: a closure would be compiled without the instruction
         // set's target features.
@@ -1442,7 +1436,7 @@ mod avx2_f32 {
                 (&v[2 * s] as &dyn Any).downcast_ref::<f32x8>(),
                 (&v[2 * s + 1] as &dyn Any).downcast_ref::<f32x8>(),
             ) else {
-                return false;
+                return None;
             };
             let (x, y): (__m256, __m256) = (cast(x), cast(y));
             let (first, second) = match level {
@@ -1464,7 +1458,7 @@ mod avx2_f32 {
             };
             *m = cast(avx._mm256_add_ps(first, second));
         }
-        true
+        Some(result)
     }
 }
 
