@@ -8,11 +8,8 @@
 //! weight gradient transposes its B a vector of rows at a time, in registers) and keep every
 //! partial sum of a block in registers.
 
-use super::aligned::Aligned;
 use super::kernel::{Real, Strided};
 use pulp::{Arch, Simd, WithSimd};
-use std::any::Any;
-use std::cell::Cell;
 use std::ops::Range;
 
 /// Rows of `C` one register block of [`gemm`] holds.
@@ -929,40 +926,6 @@ const OUTER_MIN_ROWS: usize = 8;
 /// by as many terms as fit: 16 KiB of `f32`, within L1 beside A's rows.
 const PANEL_ELEMENTS: usize = 4096;
 
-thread_local! {
-    // One panel buffer per thread and precision, reused from call to call: allocated and
-    // zeroed at every call (a panel is overwritten before it is read), it took 2.4 % of a
-    // training step's instructions.
-    static PANEL_F32: Cell<Aligned<f32>> = const { Cell::new(Aligned::new()) };
-    static PANEL_F64: Cell<Aligned<f64>> = const { Cell::new(Aligned::new()) };
-}
-
-/// This thread's panel buffer in `T` (empty on first use, or while a caller holds it), its
-/// contents unspecified; give it back with [`keep_panel`]. A function rather than a closure
-/// around the caller's loops, which would be compiled without the instruction set's target
-/// features.
-fn take_panel<T: Real>() -> Aligned<T> {
-    let mut panel: Option<Aligned<T>> = None;
-    let slot: &mut dyn Any = &mut panel;
-    if let Some(slot) = slot.downcast_mut::<Option<Aligned<f32>>>() {
-        *slot = Some(PANEL_F32.take());
-    } else if let Some(slot) = slot.downcast_mut::<Option<Aligned<f64>>>() {
-        *slot = Some(PANEL_F64.take());
-    }
-    panel.unwrap_or_default()
-}
-
-/// Returns a buffer from [`take_panel`] for the next call on this thread.
-fn keep_panel<T: Real>(panel: Aligned<T>) {
-    let mut panel = Some(panel);
-    let slot: &mut dyn Any = &mut panel;
-    if let Some(slot) = slot.downcast_mut::<Option<Aligned<f32>>>() {
-        PANEL_F32.set(slot.take().unwrap_or_default());
-    } else if let Some(slot) = slot.downcast_mut::<Option<Aligned<f64>>>() {
-        PANEL_F64.set(slot.take().unwrap_or_default());
-    }
-}
-
 impl<T: Real> WithSimd for Dots<'_, T> {
     type Output = ();
 
@@ -985,7 +948,9 @@ impl<T: Real> WithSimd for Dots<'_, T> {
                 wide / (2 * lanes)
             };
             let width = if pairs > 0 { 2 * lanes } else { lanes };
-            let mut panel = take_panel::<T>();
+            // Reused (`Real::panel_buffer`): allocated and zeroed at every call, the panel took
+            // 2.4 % of a training step's instructions, and it is overwritten before it is read.
+            let mut panel = T::panel_buffer().take();
             panel.resize_for_overwrite(self.k.min(PANEL_ELEMENTS / width) * width);
             for pair in 0..pairs {
                 self.outer_panel::<S, 2>(simd, &tree, pair * 2 * lanes, &mut panel);
@@ -993,7 +958,7 @@ impl<T: Real> WithSimd for Dots<'_, T> {
             for j0 in (pairs * 2 * lanes..wide).step_by(lanes) {
                 self.outer_panel::<S, 1>(simd, &tree, j0, &mut panel);
             }
-            keep_panel(panel);
+            T::panel_buffer().set(panel);
         }
         if wide == self.n {
             return;
@@ -1479,6 +1444,7 @@ const fn bit_reversed_lanes(lanes: usize) -> [usize; DOTS] {
 
 #[cfg(test)]
 pub(super) mod tests {
+    use super::super::aligned::Aligned;
     use super::*;
     use rand::{RngExt, SeedableRng};
 
@@ -1806,10 +1772,10 @@ pub(super) mod tests {
     fn poison_panels() {
         let mut f32s = Aligned::new();
         f32s.resize(PANEL_ELEMENTS, f32::NAN);
-        keep_panel(f32s);
+        f32::panel_buffer().set(f32s);
         let mut f64s = Aligned::new();
         f64s.resize(PANEL_ELEMENTS, f64::NAN);
-        keep_panel(f64s);
+        f64::panel_buffer().set(f64s);
     }
 
     /// `gemm_abt` through one instruction set (the function itself takes the best).

@@ -14,11 +14,14 @@
 //! contiguous, vectorised one.
 
 use super::activation::Activation;
+use super::aligned::Aligned;
 use super::blocked::Epilogue;
 use multiversion::multiversion;
 use pulp::Simd;
+use std::cell::Cell;
 use std::fmt::Debug;
 use std::ops::{Add, AddAssign, Mul, MulAssign};
+use std::thread::LocalKey;
 
 /// A floating-point type the batched kernels run in (`f64` or `f32`).
 pub(crate) trait Real:
@@ -97,6 +100,10 @@ pub(crate) trait Real:
     fn vectors<S: Simd>(x: &[Self]) -> (&[Self::Vector<S>], &[Self]);
     /// [`vectors`](Real::vectors) of a mutable slice.
     fn vectors_mut<S: Simd>(x: &mut [Self]) -> (&mut [Self::Vector<S>], &mut [Self]);
+    /// This thread's buffer of this type for the transposed panels of
+    /// [`gemm_abt`](super::blocked::gemm_abt), reused from call to call (take it, give it
+    /// back); empty until first given back, its contents unspecified.
+    fn panel_buffer() -> &'static LocalKey<Cell<Aligned<Self>>>;
 }
 
 /// `Real` for a float type, with the names of pulp's vector operations on it.
@@ -160,6 +167,12 @@ macro_rules! impl_real {
             #[inline(always)]
             fn vectors_mut<S: Simd>(x: &mut [$t]) -> (&mut [S::$v], &mut [$t]) {
                 S::$split_mut(x)
+            }
+            fn panel_buffer() -> &'static LocalKey<Cell<Aligned<$t>>> {
+                thread_local! {
+                    static PANEL: Cell<Aligned<$t>> = const { Cell::new(Aligned::new()) };
+                }
+                &PANEL
             }
             fn from_f64(v: f64) -> $t {
                 v as $t
