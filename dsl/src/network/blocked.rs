@@ -283,6 +283,20 @@ pub(crate) fn gemm<T: Real>(
     accumulate: bool,
     epilogue: Epilogue<'_, T>,
 ) {
+    T::gemm(m, n, k, a, b, c, accumulate, epilogue)
+}
+
+/// [`gemm`]'s body, which [`Real::gemm`] compiles for each float type.
+pub(super) fn gemm_in<T: Real>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided<'_, T>,
+    b: &[T],
+    c: &mut [T],
+    accumulate: bool,
+    epilogue: Epilogue<'_, T>,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -881,6 +895,19 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
 /// order, the lanes are added in a fixed tree, and the sum is added to `C`. Results are
 /// deterministic on a machine but may differ in rounding between vector widths.
 pub(crate) fn gemm_abt<T: Real>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    b: &[T],
+    c: &mut [T],
+    ldc: usize,
+) {
+    T::gemm_abt(m, n, k, a, b, c, ldc)
+}
+
+/// [`gemm_abt`]'s body, which [`Real::gemm_abt`] compiles for each float type.
+pub(super) fn gemm_abt_in<T: Real>(
     m: usize,
     n: usize,
     k: usize,

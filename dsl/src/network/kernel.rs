@@ -104,6 +104,23 @@ pub(crate) trait Real:
     /// [`gemm_abt`](super::blocked::gemm_abt), reused from call to call (take it, give it
     /// back); empty until first given back, its contents unspecified.
     fn panel_buffer() -> &'static LocalKey<Cell<Aligned<Self>>>;
+    /// [`blocked::gemm`](super::blocked::gemm) in this type. As a method of each float type it
+    /// is compiled once, in this crate: a generic function is compiled again in every crate
+    /// whose generic code reaches it (a closure passed to `vjp_batch`, say), and the blocked
+    /// kernels, one per instruction set, made each of those crates' builds minutes longer.
+    fn gemm(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: Strided<'_, Self>,
+        b: &[Self],
+        c: &mut [Self],
+        accumulate: bool,
+        epilogue: Epilogue<'_, Self>,
+    );
+    /// [`blocked::gemm_abt`](super::blocked::gemm_abt) in this type, compiled once here like
+    /// [`gemm`](Real::gemm).
+    fn gemm_abt(m: usize, n: usize, k: usize, a: &[Self], b: &[Self], c: &mut [Self], ldc: usize);
 }
 
 /// `Real` for a float type, with the names of pulp's vector operations on it.
@@ -173,6 +190,29 @@ macro_rules! impl_real {
                     static PANEL: Cell<Aligned<$t>> = const { Cell::new(Aligned::new()) };
                 }
                 &PANEL
+            }
+            fn gemm(
+                m: usize,
+                n: usize,
+                k: usize,
+                a: Strided<'_, $t>,
+                b: &[$t],
+                c: &mut [$t],
+                accumulate: bool,
+                epilogue: Epilogue<'_, $t>,
+            ) {
+                super::blocked::gemm_in(m, n, k, a, b, c, accumulate, epilogue)
+            }
+            fn gemm_abt(
+                m: usize,
+                n: usize,
+                k: usize,
+                a: &[$t],
+                b: &[$t],
+                c: &mut [$t],
+                ldc: usize,
+            ) {
+                super::blocked::gemm_abt_in(m, n, k, a, b, c, ldc)
             }
             fn from_f64(v: f64) -> $t {
                 v as $t
