@@ -106,8 +106,9 @@ pub(crate) trait Real:
     fn panel_buffer() -> &'static LocalKey<Cell<Aligned<Self>>>;
     /// [`blocked::gemm`](super::blocked::gemm) in this type. As a method of each float type it
     /// is compiled once, in this crate: a generic function is compiled again in every crate
-    /// whose generic code reaches it (a closure passed to `vjp_batch`, say), and the blocked
-    /// kernels, one per instruction set, made each of those crates' builds minutes longer.
+    /// that instantiates generic code reaching it (an engine generic over its `Network`, in a
+    /// test), and the blocked kernels, one per instruction set, made each such build minutes
+    /// longer.
     fn gemm(
         m: usize,
         n: usize,
