@@ -3,8 +3,8 @@
 //! The batched passes load and store whole vectors along rows of a few hundred elements; from
 //! the allocator's 16-byte alignment most 64-byte vectors straddle two cache lines (aligning
 //! the passes' buffers took 5 % off `ofm bench train-step` and 9 % off `ofm bench smc-update`
-//! in alternated runs, see README). The buffer over-allocates one line and starts its slice at
-//! the first aligned element, found with the safe [`pointer::align_offset`].
+//! in alternated runs, see docs/performance.md). The buffer over-allocates one line and starts
+//! its slice at the first aligned element, found with the safe [`pointer::align_offset`].
 
 use std::ops::{Deref, DerefMut};
 
