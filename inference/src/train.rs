@@ -499,23 +499,34 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         }
         batch.clear();
         ys.clear();
-        // Written straight into the batch's rows (this runs per sample, the network per batch).
-        let mut eps_at = 0;
+        // Written straight into the batch's rows, a value at a time into reserved space: a row is
+        // a few values, for which `extend_from_slice`'s call to `memcpy` cost more than the copy.
+        let datum_objects: usize = batch_idx
+            .iter()
+            .map(|&t| self.data.objects_of(t).len())
+            .sum();
+        let (samples, sample_objects) = (batch_idx.len() * s_count, datum_objects * s_count);
+        batch.globals.reserve(samples * self.data.g);
+        batch.objects.reserve(sample_objects * self.data.f);
+        batch.latents.reserve(sample_objects * d);
+        batch.offsets.reserve(samples);
+        ys.reserve(samples);
+        let (mut eps_at, mut end) = (0, 0);
         for &t in batch_idx.iter() {
             let objs = self.data.objects_of(t);
             let (globals, features) = (self.data.globals_of(t), self.data.features_of(t));
-            ys.extend(std::iter::repeat_n(self.data.outcomes[t], s_count));
+            let y = self.data.outcomes[t];
             for _ in 0..s_count {
-                batch.globals.extend_from_slice(globals);
-                batch.objects.extend_from_slice(features);
+                ys.push(y);
+                globals.iter().for_each(|&v| batch.globals.push(v));
+                features.iter().for_each(|&v| batch.objects.push(v));
                 for &k in objs {
-                    let r = k * d..(k + 1) * d;
-                    let noise = &eps[eps_at..eps_at + d];
-                    let z = q_mean[r.clone()].iter().zip(&q_std[r]).zip(noise);
-                    batch.latents.extend(z.map(|((&m, &s), &e)| m + s * e));
-                    eps_at += d;
+                    for j in k * d..(k + 1) * d {
+                        batch.latents.push(q_mean[j] + q_std[j] * eps[eps_at]);
+                        eps_at += 1;
+                    }
                 }
-                let end = batch.total_objects() + objs.len();
+                end += objs.len();
                 batch.offsets.push(end);
             }
         }
@@ -535,25 +546,17 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         d_mean.resize(q_mean.len(), 0.0);
         d_log_std.clear();
         d_log_std.resize(q_mean.len(), 0.0);
-        // Object rows of grads.latents and ε run in the same order.
-        let mut rows = grads
-            .latents
-            .chunks_exact(d.max(1))
-            .zip(eps.chunks_exact(d.max(1)));
+        // grads.latents and ε run in the order the batch was built in.
+        let mut at = 0;
         for &t in batch_idx.iter() {
             let objs = self.data.objects_of(t);
             for _ in 0..s_count {
                 for &k in objs {
-                    let Some((dz, noise)) = rows.next() else {
-                        break;
-                    };
-                    let r = k * d..(k + 1) * d;
-                    let targets = d_mean[r.clone()].iter_mut().zip(&mut d_log_std[r.clone()]);
-                    for (((dm, ds), &sd), (&dz, &e)) in
-                        targets.zip(&q_std[r]).zip(dz.iter().zip(noise))
-                    {
-                        *dm += dz;
-                        *ds += dz * sd * e;
+                    for j in k * d..(k + 1) * d {
+                        let (dz, e) = (grads.latents[at], eps[at]);
+                        d_mean[j] += dz;
+                        d_log_std[j] += dz * q_std[j] * e;
+                        at += 1;
                     }
                 }
             }
