@@ -499,18 +499,9 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         }
         batch.clear();
         ys.clear();
-        // Written straight into the batch's rows, a value at a time into reserved space: a row is
-        // a few values, for which `extend_from_slice`'s call to `memcpy` cost more than the copy.
-        let datum_objects: usize = batch_idx
-            .iter()
-            .map(|&t| self.data.objects_of(t).len())
-            .sum();
-        let (samples, sample_objects) = (batch_idx.len() * s_count, datum_objects * s_count);
-        batch.globals.reserve(samples * self.data.g);
-        batch.objects.reserve(sample_objects * self.data.f);
-        batch.latents.reserve(sample_objects * d);
-        batch.offsets.reserve(samples);
-        ys.reserve(samples);
+        // Written straight into the batch's rows a value at a time (the buffers keep their
+        // capacity from step to step): a row is a few values, for which `extend_from_slice`'s
+        // call to `memcpy` cost more than the copy.
         let (mut eps_at, mut end) = (0, 0);
         for &t in batch_idx.iter() {
             let objs = self.data.objects_of(t);
