@@ -711,6 +711,26 @@ impl<T: Real, F: Finish<T>> ColumnsOfB<'_, T, F> {
     }
 }
 
+/// `acc[i] += a_p[i] · row[..NV·lanes]` for each of the `M` rows: one term of a
+/// [`RowBlock`]'s product. A function rather than a closure, which would not inherit the
+/// target features of the kernel it is called from.
+#[inline(always)]
+fn add_term<T: Real, S: Simd, const M: usize, const NV: usize>(
+    simd: S,
+    acc: &mut [[T::Vector<S>; NV]; M],
+    row: &[T],
+    a_p: [T; M],
+) {
+    let (row, _) = T::vectors::<S>(&row[..NV * T::lanes::<S>()]);
+    let row: &[T::Vector<S>; NV] = row.try_into().expect("NV vectors");
+    for (acc_i, &a_ip) in acc.iter_mut().zip(&a_p) {
+        let w = T::splat(simd, a_ip);
+        for (v, &x) in acc_i.iter_mut().zip(row) {
+            *v = T::fma(simd, w, x, *v);
+        }
+    }
+}
+
 /// Where a row block of a [`Product`] reads its rows of `A`.
 #[derive(Clone, Copy)]
 enum BlockOfA<'a, T> {
@@ -751,39 +771,45 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
             BlockOfA::Rows { data, ld } => {
                 let rows: [&[T]; M] =
                     std::array::from_fn(|i| &data[(self.i0 + i) * ld..][..self.k]);
-                self.columns::<S, M, NV>(simd, columns, c, |p| std::array::from_fn(|i| rows[i][p]));
+                let a_at = |p: usize| std::array::from_fn(|i| rows[i][p]);
+                self.columns::<S, M, NV>(simd, columns, c, (a_at, (0..self.k).map(a_at)));
             }
             BlockOfA::Packed(panel) => {
                 let (at_p, _) = panel[..M * self.k].as_chunks::<M>();
                 assert_eq!(at_p.len(), self.k);
-                self.columns::<S, M, NV>(simd, columns, c, |p| at_p[p]);
+                let a_terms = at_p.iter().copied();
+                self.columns::<S, M, NV>(simd, columns, c, (|p| at_p[p], a_terms));
             }
         }
     }
 
-    /// [`run`](RowBlock::run) with `a_at(p)` the block's elements of A at `p`.
+    /// [`run`](RowBlock::run) with `a_at(p)` the block's elements of A at `p`, and `a_terms`
+    /// the same for `p = 0, 1, …, k − 1` in turn.
     #[inline(always)]
     fn columns<S: Simd, const M: usize, const NV: usize>(
         self,
         simd: S,
         columns: Range<usize>,
         c: &mut [T],
-        a_at: impl Fn(usize) -> [T; M] + Copy,
+        (a_at, a_terms): (
+            impl Fn(usize) -> [T; M] + Copy,
+            impl Iterator<Item = [T; M]> + Clone,
+        ),
     ) {
         let lanes = T::lanes::<S>();
         let (mut c0, end) = (columns.start, columns.end);
         // Blocks of `NV` vectors, then of two and one (so that a narrow remainder still keeps
         // several multiply–add chains going), then a partial vector.
         while c0 + NV * lanes <= end {
-            self.vectors::<S, M, NV>(simd, c0, c, a_at);
+            self.vectors::<S, M, NV>(simd, c0, c, a_terms.clone());
             c0 += NV * lanes;
         }
         if c0 + 2 * lanes <= end {
-            self.vectors::<S, M, 2>(simd, c0, c, a_at);
+            self.vectors::<S, M, 2>(simd, c0, c, a_terms.clone());
             c0 += 2 * lanes;
         }
         if c0 + lanes <= end {
-            self.vectors::<S, M, 1>(simd, c0, c, a_at);
+            self.vectors::<S, M, 1>(simd, c0, c, a_terms.clone());
             c0 += lanes;
         }
         if c0 < end {
@@ -798,7 +824,7 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
         simd: S,
         c0: usize,
         c: &mut [T],
-        a_at: impl Fn(usize) -> [T; M],
+        a_terms: impl Iterator<Item = [T; M]>,
     ) {
         let RowBlock {
             i0,
@@ -821,15 +847,19 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
                 *acc_i = *v;
             }
         }
-        for p in 0..k {
-            let start = p * ldb + c0 - b_shift;
-            let (row, _) = T::vectors::<S>(&b[start..start + width]);
-            let row: &[T::Vector<S>; NV] = row.try_into().expect("NV vectors");
-            for (acc_i, &a_ip) in acc.iter_mut().zip(&a_at(p)) {
-                let w = T::splat(simd, a_ip);
-                for (v, &x) in acc_i.iter_mut().zip(row) {
-                    *v = T::fma(simd, w, x, *v);
-                }
+        // B's rows at these columns one stride apart: all but the last as exact chunks of a
+        // stride, the last on its own (it may end short of a stride), and A's terms as an
+        // iterator, so that the loop takes each without recomputing and checking its bounds.
+        if k > 0 {
+            assert!(width <= ldb, "a block wider than B's rows");
+            let start = c0 - b_shift;
+            let (whole, last) = b[start..].split_at((k - 1) * ldb);
+            let mut a_terms = a_terms;
+            for (row, a_p) in whole.chunks_exact(ldb).zip(a_terms.by_ref()) {
+                add_term::<T, S, M, NV>(simd, &mut acc, row, a_p);
+            }
+            if let Some(a_p) = a_terms.next() {
+                add_term::<T, S, M, NV>(simd, &mut acc, last, a_p);
             }
         }
         for (i, acc_i) in acc.iter_mut().enumerate() {
@@ -1140,10 +1170,25 @@ impl<T: Real> Dots<'_, T> {
                 std::array::from_fn(|j| T::vectors::<S>(&b[rj[j] * k..rj[j] * k + k]).0);
             let mut acc = [[zero; NR]; MR];
             for q in 0..whole {
-                for (acc_i, x) in acc.iter_mut().zip(&av) {
-                    let x = x[q];
-                    for (v, y) in acc_i.iter_mut().zip(&bv) {
-                        *v = T::fma(simd, x, y[q], *v);
+                // The narrower side's vectors stay in registers while the other side's pass
+                // one at a time: 12 accumulators + min(MR, NR) + 1 fit AVX2's 16 registers,
+                // where holding both sides (2 × 6: 12 + 2 + 6) spilled four accumulators to
+                // the stack in the loop. Each accumulator still takes one multiply–add per `q`.
+                if MR <= NR {
+                    let x: [T::Vector<S>; MR] = std::array::from_fn(|i| av[i][q]);
+                    for (j, y) in bv.iter().enumerate() {
+                        let y = y[q];
+                        for (acc_i, &x) in acc.iter_mut().zip(&x) {
+                            acc_i[j] = T::fma(simd, x, y, acc_i[j]);
+                        }
+                    }
+                } else {
+                    let y: [T::Vector<S>; NR] = std::array::from_fn(|j| bv[j][q]);
+                    for (acc_i, x) in acc.iter_mut().zip(&av) {
+                        let x = x[q];
+                        for (v, &y) in acc_i.iter_mut().zip(&y) {
+                            *v = T::fma(simd, x, y, *v);
+                        }
                     }
                 }
             }
