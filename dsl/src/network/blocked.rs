@@ -771,30 +771,26 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
             BlockOfA::Rows { data, ld } => {
                 let rows: [&[T]; M] =
                     std::array::from_fn(|i| &data[(self.i0 + i) * ld..][..self.k]);
-                let a_at = |p: usize| std::array::from_fn(|i| rows[i][p]);
-                self.columns::<S, M, NV>(simd, columns, c, (a_at, (0..self.k).map(a_at)));
+                let a_terms = (0..self.k).map(|p| std::array::from_fn(|i| rows[i][p]));
+                self.columns::<S, M, NV>(simd, columns, c, a_terms);
             }
             BlockOfA::Packed(panel) => {
                 let (at_p, _) = panel[..M * self.k].as_chunks::<M>();
                 assert_eq!(at_p.len(), self.k);
-                let a_terms = at_p.iter().copied();
-                self.columns::<S, M, NV>(simd, columns, c, (|p| at_p[p], a_terms));
+                self.columns::<S, M, NV>(simd, columns, c, at_p.iter().copied());
             }
         }
     }
 
-    /// [`run`](RowBlock::run) with `a_at(p)` the block's elements of A at `p`, and `a_terms`
-    /// the same for `p = 0, 1, …, k − 1` in turn.
+    /// [`run`](RowBlock::run) with `a_terms` the block's elements of A at `p = 0, 1, …, k − 1`
+    /// in turn.
     #[inline(always)]
     fn columns<S: Simd, const M: usize, const NV: usize>(
         self,
         simd: S,
         columns: Range<usize>,
         c: &mut [T],
-        (a_at, a_terms): (
-            impl Fn(usize) -> [T; M] + Copy,
-            impl Iterator<Item = [T; M]> + Clone,
-        ),
+        a_terms: impl Iterator<Item = [T; M]> + Clone,
     ) {
         let lanes = T::lanes::<S>();
         let (mut c0, end) = (columns.start, columns.end);
@@ -813,7 +809,7 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
             c0 += lanes;
         }
         if c0 < end {
-            self.partial::<S, M>(simd, c0..end, c, a_at);
+            self.partial::<S, M>(simd, c0..end, c, a_terms);
         }
     }
 
@@ -878,7 +874,7 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
         simd: S,
         columns: Range<usize>,
         c: &mut [T],
-        a_at: impl Fn(usize) -> [T; M],
+        a_terms: impl Iterator<Item = [T; M]>,
     ) {
         let RowBlock {
             i0,
@@ -897,10 +893,10 @@ impl<T: Real, F: Finish<T>> RowBlock<'_, T, F> {
                 *v = T::load_partial(simd, &c[i * n + c0..i * n + end]);
             }
         }
-        for p in 0..k {
+        for (p, a_p) in a_terms.take(k).enumerate() {
             let start = p * ldb + c0 - b_shift;
             let x = T::load_partial(simd, &b[start..start + (end - c0)]);
-            for (v, &a_ip) in acc.iter_mut().zip(&a_at(p)) {
+            for (v, &a_ip) in acc.iter_mut().zip(&a_p) {
                 *v = T::fma(simd, T::splat(simd, a_ip), x, *v);
             }
         }
