@@ -911,7 +911,7 @@ fn latent_grid_pass_on_nearby_latents_equals_the_full_batch() {
     }
 }
 
-/// The GNN has no grid pass of its own: the default runs the full batch.
+/// The GNN has no grid pass of its own: the default gives the full batch's outputs.
 #[test]
 fn latent_grid_default_is_the_full_batch() {
     let mut r = rng(41);
@@ -933,6 +933,74 @@ fn latent_grid_default_is_the_full_batch() {
     let mut narrow = Vec::new();
     net.forward_latent_grid_f32(&p, &grid, &mut narrow);
     assert_eq!(narrow, got.iter().map(|&v| v as f32).collect::<Vec<_>>());
+}
+
+/// A network that takes every pass of the GNN it wraps except the grid pass, and records the
+/// largest batch its batched forward pass was handed.
+#[derive(Clone, Debug)]
+struct LargestBatch {
+    net: GraphNet,
+    largest: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl Network for LargestBatch {
+    fn io(&self) -> IoDims {
+        self.net.io()
+    }
+    fn layout(&self) -> ofm_dsl::network::ParamLayout {
+        self.net.layout()
+    }
+    fn init<R: rand::Rng + ?Sized>(&self, rng: &mut R) -> Vec<f64> {
+        self.net.init(rng)
+    }
+    fn forward<D: ofm_dsl::scalar::Scalar>(&self, params: &[D], sample: &Sample<'_, D>) -> Vec<D> {
+        self.net.forward(params, sample)
+    }
+    fn forward_batch(&self, params: &[f64], batch: &Batch, out: &mut Vec<f64>) {
+        self.largest
+            .fetch_max(batch.len(), std::sync::atomic::Ordering::Relaxed);
+        self.net.forward_batch(params, batch, out)
+    }
+}
+
+/// The default grid pass over more pairs than one pass takes: runs of at most
+/// `GRID_PAIRS_PER_PASS` pairs (so a large grid does not grow a thread's buffers), each put in
+/// place, the outputs those of the full batch bit for bit (a sample's outputs do not depend on
+/// the batch around it).
+#[test]
+fn latent_grid_default_runs_bounded_passes() {
+    use ofm_dsl::network::GRID_PAIRS_PER_PASS;
+    let mut r = rng(43);
+    let dims = IoDims {
+        outputs: 2,
+        ..stacking_dims()
+    };
+    let mut net = GraphNet::above_to_below(5).rounds(2);
+    net.bind(&dims).unwrap();
+    let p = params_for(&net, &mut r);
+    let contexts = batch_for(&dims, 3, &[2, 4, 5], &mut r);
+    let slots = vec![vec![0], vec![1, 3], vec![4]];
+    // 3 × 700 pairs: two full runs and a partial one.
+    let latents = uniform(&mut r, 700 * 3, 1.0);
+    let grid = ofm_dsl::network::LatentGrid {
+        contexts: &contexts,
+        slots: &slots,
+        latents: &latents,
+    };
+    assert!(
+        grid.len() > 2 * GRID_PAIRS_PER_PASS && !grid.len().is_multiple_of(GRID_PAIRS_PER_PASS)
+    );
+    let mut want = Vec::new();
+    net.forward_batch(&p, &grid.to_batch(), &mut want);
+    let wrapped = LargestBatch {
+        net,
+        largest: Default::default(),
+    };
+    let mut got = Vec::new();
+    wrapped.forward_latent_grid(&p, &grid, &mut got);
+    assert_eq!(got, output_major(&want, 2));
+    let largest = wrapped.largest.load(std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(largest, GRID_PAIRS_PER_PASS);
 }
 
 /// A batch's outputs (`rows × outputs`) output-major (`outputs × rows`), as the grid pass

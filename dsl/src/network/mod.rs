@@ -12,6 +12,7 @@ use crate::scalar::Scalar;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::fmt::Debug;
+use std::ops::Range;
 
 /// How many objects one transition involves.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -223,6 +224,12 @@ impl Batch {
 /// order) saves the most. The outputs do not depend on the order beyond rounding.
 pub const LATENT_CHUNK: usize = 64;
 
+/// The most (context, latent) pairs the default [`Network::forward_latent_grid`] hands one
+/// [`Network::forward_batch`]: enough that a pass's fixed costs are spread thin, few enough
+/// that its buffers stay small (an SMC update of the stacking network meets grids of 256
+/// particles × tens of observations).
+pub const GRID_PAIRS_PER_PASS: usize = 1024;
+
 /// Every pairing of one varying object's latent vectors with a set of contexts — the inputs of
 /// an SMC likelihood, where each particle `z_p` meets every past observation `t`.
 ///
@@ -263,27 +270,35 @@ impl LatentGrid<'_> {
 
     /// Every pair as one batch: sample `t·n_latents + p` is context `t` with `z_p`.
     pub fn to_batch(&self) -> Batch {
-        let d = self.contexts.latent_dim();
         let c = self.contexts;
+        let mut batch = Batch::new(c.globals_dim(), c.object_dim(), c.latent_dim());
+        self.pairs_into(0..self.len(), &mut batch);
+        batch
+    }
+
+    /// Pairs `pairs` (numbered as in [`to_batch`](LatentGrid::to_batch)) as the samples of
+    /// `batch`, which is cleared first and keeps its allocations.
+    pub fn pairs_into(&self, pairs: Range<usize>, batch: &mut Batch) {
+        let c = self.contexts;
+        let d = c.latent_dim();
         assert_eq!(
             self.slots.len(),
             c.len(),
             "LatentGrid: one slot list per context"
         );
-        let mut batch = Batch::new(c.globals_dim(), c.object_dim(), d);
+        assert!(pairs.end <= self.len(), "LatentGrid: pairs beyond the grid");
+        batch.clear();
+        let n = self.n_latents();
         let mut latents = Vec::new();
-        for (t, slots) in self.slots.iter().enumerate().take(c.len()) {
-            let sample = c.sample(t);
-            for z in self.latents.chunks_exact(d.max(1)).take(self.n_latents()) {
-                latents.clear();
-                latents.extend_from_slice(sample.latents);
-                for &s in slots {
-                    latents[s * d..(s + 1) * d].copy_from_slice(z);
-                }
-                batch.push_objects(sample.globals, sample.objects, &latents, sample.n_objects);
+        for r in pairs {
+            let (sample, z) = (c.sample(r / n), &self.latents[(r % n) * d..(r % n + 1) * d]);
+            latents.clear();
+            latents.extend_from_slice(sample.latents);
+            for &s in &self.slots[r / n] {
+                latents[s * d..(s + 1) * d].copy_from_slice(z);
             }
+            batch.push_objects(sample.globals, sample.objects, &latents, sample.n_objects);
         }
-        batch
     }
 }
 
@@ -424,16 +439,31 @@ pub trait Network: Clone + Debug + Send + Sync {
     /// pairs, as a vectorised likelihood reads it
     /// ([`Likelihood::log_mean_likelihood_rows`](crate::outcome::Likelihood::log_mean_likelihood_rows)).
     ///
-    /// The default runs [`forward_batch`](Network::forward_batch) on the full batch and
-    /// transposes it. The MLP overrides it to compute each layer's context-only and latent-only
-    /// terms once rather than once per pair, and to skip the ReLUs that do not change sign over
-    /// the grid's latents.
+    /// The default runs [`forward_batch`](Network::forward_batch) on runs of at most
+    /// [`GRID_PAIRS_PER_PASS`] pairs and transposes each into place, so that a pass's buffers
+    /// (a thread's scratch keeps its largest) stay the same size however large the grid. The MLP
+    /// overrides it to compute each layer's context-only and latent-only terms once rather than
+    /// once per pair, and to skip the ReLUs that do not change sign over the grid's latents.
     fn forward_latent_grid(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<f64>) {
-        let mut by_pair = Vec::new();
-        self.forward_batch(params, &grid.to_batch(), &mut by_pair);
-        let outputs = self.io().outputs;
+        let (pairs, outputs) = (grid.len(), self.io().outputs);
         out.clear();
-        out.extend((0..outputs).flat_map(|j| by_pair.iter().skip(j).step_by(outputs.max(1))));
+        out.resize(pairs * outputs, 0.0);
+        if outputs == 0 {
+            return;
+        }
+        let c = grid.contexts;
+        let mut batch = Batch::new(c.globals_dim(), c.object_dim(), c.latent_dim());
+        let mut by_pair = Vec::new();
+        for start in (0..pairs).step_by(GRID_PAIRS_PER_PASS) {
+            let end = (start + GRID_PAIRS_PER_PASS).min(pairs);
+            grid.pairs_into(start..end, &mut batch);
+            self.forward_batch(params, &batch, &mut by_pair);
+            for (r, row) in (start..end).zip(by_pair.chunks_exact(outputs)) {
+                for (j, &v) in row.iter().enumerate() {
+                    out[j * pairs + r] = v;
+                }
+            }
+        }
     }
 
     /// The precision of the network's forward-only passes: a caller that reads
