@@ -14,6 +14,12 @@ use ofm_dsl::scalar::{Scalar, log_sum_exp, log_sum_exp_generic};
 use std::cell::Cell;
 use std::ops::Range;
 
+/// The most (observation, particle) pairs of one grid pass of
+/// [`EnsembleTarget::log_likelihood_batch`]: the pass keeps every member's outputs over its
+/// pairs, 10 members × 2 outputs × 2¹⁶ pairs × 8 bytes ≈ 10 MB a thread at most, where a history
+/// of tens of thousands of observations would otherwise keep gigabytes.
+const PAIRS_PER_GRID: usize = 1 << 16;
+
 /// Buffers of [`EnsembleTarget::log_likelihood_batch`] (one set per thread).
 #[derive(Debug, Default)]
 struct GridScratch {
@@ -131,6 +137,88 @@ impl<'a, N: Network, L: Likelihood> EnsembleTarget<'a, N, L> {
         }
         batch.push_objects(&o.globals, &o.features, scratch, o.n_objects);
     }
+
+    /// [`log_likelihood_batch`](LatentTarget::log_likelihood_batch) by grid passes of at most
+    /// `max_pairs` (observation, particle) pairs (at least one observation each), so that the
+    /// members' outputs a thread keeps stay the same size however long the history. Each
+    /// particle's terms are added in the observations' order, as in one pass.
+    fn log_likelihood_by_grids(
+        &self,
+        particles: &[f64],
+        range: Range<usize>,
+        out: &mut [f64],
+        max_pairs: usize,
+    ) {
+        // Each sum starts where `Iterator::sum` starts, at −0.0, as the sums of one pass did.
+        out.iter_mut().for_each(|o| *o = -0.0);
+        if range.is_empty() {
+            out.iter_mut().for_each(|o| *o = 0.0);
+            return;
+        }
+        let per_grid = (max_pairs / out.len().max(1)).max(1);
+        for start in range.clone().step_by(per_grid) {
+            self.add_grid_log_likelihood(particles, start..(start + per_grid).min(range.end), out);
+        }
+    }
+
+    /// Adds `Σ_{t ∈ range} log p(y_t | z_p)` to `out[p]`, by one grid pass per member.
+    fn add_grid_log_likelihood(&self, particles: &[f64], range: Range<usize>, out: &mut [f64]) {
+        let n_p = out.len();
+        let n_t = range.len();
+        let net = self.model.net();
+        // Every (observation, particle) pair, with the new object's slots taking the particle.
+        let mut contexts = Batch::for_dims(&net.io());
+        let mut slots = Vec::with_capacity(n_t);
+        for o in &self.obs[range.clone()] {
+            contexts.push_objects(&o.globals, &o.features, &o.latents, o.n_objects);
+            slots.push(o.slots.clone());
+        }
+        let grid = LatentGrid {
+            contexts: &contexts,
+            slots: &slots,
+            latents: particles,
+        };
+        let m = self.model.n_members();
+        // This thread's buffers, reused across calls: the outputs of a member over the grid
+        // run to megabytes, and fresh ones would be zeroed and page-faulted every time.
+        let mut s = GRID_SCRATCH.take();
+        // Grid row t·n_p + p is observation t with particle p.
+        s.ys.clear();
+        s.ys.extend((0..n_t * n_p).map(|r| self.obs[range.start + r / n_p].y));
+        s.by_row.resize(n_t * n_p, 0.0);
+        // Each member's outputs over the grid, then the ensemble mixture at every pair; in
+        // `f32` when the pass runs in `f32`, whose outputs widening would not make more exact.
+        let (outcome, rows) = (self.model.outcome(), &mut s.by_row[..n_t * n_p]);
+        match net.grid_precision() {
+            Precision::F32 => {
+                s.member_outputs_f32.resize_with(m, Vec::new);
+                for (k, outputs) in s.member_outputs_f32.iter_mut().enumerate() {
+                    net.forward_latent_grid_f32(self.model.member_params(k), &grid, outputs);
+                }
+                let members: Vec<&[f32]> = s.member_outputs_f32[..m]
+                    .iter()
+                    .map(Vec::as_slice)
+                    .collect();
+                outcome.log_mean_likelihood_rows_f32(&members, &s.ys, rows);
+            }
+            Precision::F64 => {
+                s.member_outputs.resize_with(m, Vec::new);
+                for (k, outputs) in s.member_outputs.iter_mut().enumerate() {
+                    net.forward_latent_grid(self.model.member_params(k), &grid, outputs);
+                }
+                let members: Vec<&[f64]> =
+                    s.member_outputs[..m].iter().map(Vec::as_slice).collect();
+                outcome.log_mean_likelihood_rows(&members, &s.ys, rows);
+            }
+        }
+        // Added over observations in order, per particle.
+        for (p, o) in out.iter_mut().enumerate() {
+            for t in 0..n_t {
+                *o += s.by_row[t * n_p + p] - self.log_jacobian;
+            }
+        }
+        GRID_SCRATCH.set(s);
+    }
 }
 
 impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
@@ -178,65 +266,7 @@ impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
     }
 
     fn log_likelihood_batch(&self, particles: &[f64], range: Range<usize>, out: &mut [f64]) {
-        let n_p = out.len();
-        out.iter_mut().for_each(|o| *o = 0.0);
-        let n_t = range.len();
-        if n_t == 0 {
-            return;
-        }
-        let net = self.model.net();
-        // Every (observation, particle) pair, with the new object's slots taking the particle.
-        let mut contexts = Batch::for_dims(&net.io());
-        let mut slots = Vec::with_capacity(n_t);
-        for o in &self.obs[range.clone()] {
-            contexts.push_objects(&o.globals, &o.features, &o.latents, o.n_objects);
-            slots.push(o.slots.clone());
-        }
-        let grid = LatentGrid {
-            contexts: &contexts,
-            slots: &slots,
-            latents: particles,
-        };
-        let m = self.model.n_members();
-        // This thread's buffers, reused across calls: the outputs of a member over the grid
-        // run to megabytes, and fresh ones would be zeroed and page-faulted every time.
-        let mut s = GRID_SCRATCH.take();
-        // Grid row t·n_p + p is observation t with particle p.
-        s.ys.clear();
-        s.ys.extend((0..n_t * n_p).map(|r| self.obs[range.start + r / n_p].y));
-        s.by_row.resize(n_t * n_p, 0.0);
-        // Each member's outputs over the grid, then the ensemble mixture at every pair; in
-        // `f32` when the pass runs in `f32`, whose outputs widening would not make more exact.
-        let (outcome, rows) = (self.model.outcome(), &mut s.by_row[..n_t * n_p]);
-        match net.grid_precision() {
-            Precision::F32 => {
-                s.member_outputs_f32.resize_with(m, Vec::new);
-                for (k, outputs) in s.member_outputs_f32.iter_mut().enumerate() {
-                    net.forward_latent_grid_f32(self.model.member_params(k), &grid, outputs);
-                }
-                let members: Vec<&[f32]> = s.member_outputs_f32[..m]
-                    .iter()
-                    .map(Vec::as_slice)
-                    .collect();
-                outcome.log_mean_likelihood_rows_f32(&members, &s.ys, rows);
-            }
-            Precision::F64 => {
-                s.member_outputs.resize_with(m, Vec::new);
-                for (k, outputs) in s.member_outputs.iter_mut().enumerate() {
-                    net.forward_latent_grid(self.model.member_params(k), &grid, outputs);
-                }
-                let members: Vec<&[f64]> =
-                    s.member_outputs[..m].iter().map(Vec::as_slice).collect();
-                outcome.log_mean_likelihood_rows(&members, &s.ys, rows);
-            }
-        }
-        // Summed over observations in order, per particle.
-        for (p, o) in out.iter_mut().enumerate() {
-            *o = (0..n_t)
-                .map(|t| s.by_row[t * n_p + p] - self.log_jacobian)
-                .sum();
-        }
-        GRID_SCRATCH.set(s);
+        self.log_likelihood_by_grids(particles, range, out, PAIRS_PER_GRID);
     }
 
     fn log_posterior_and_grad(&self, z: &[f64], n: usize) -> (f64, Vec<f64>) {
@@ -342,6 +372,17 @@ mod tests {
                 .collect();
             let mut got = vec![0.0; 21];
             target.log_likelihood_batch(&particles, 2..7, &mut got);
+            // Grids of two observations (and a last of one), or of one: the same bits.
+            for max_pairs in [2 * 21, 1] {
+                let mut by_grids = vec![0.0; 21];
+                target.log_likelihood_by_grids(&particles, 2..7, &mut by_grids, max_pairs);
+                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(&by_grids),
+                    bits(&got),
+                    "{precision:?}, {max_pairs} pairs a grid"
+                );
+            }
             for (p, g) in got.iter().enumerate() {
                 let z = &particles[2 * p..2 * p + 2];
                 let want: f64 = (2..7).map(|t| target.log_likelihood::<f64>(z, t)).sum();
