@@ -15,9 +15,9 @@ use std::cell::Cell;
 use std::ops::Range;
 
 /// The most (observation, particle) pairs of one grid pass of
-/// [`EnsembleTarget::log_likelihood_batch`]: the pass keeps every member's outputs over its
-/// pairs, 10 members × 2 outputs × 2¹⁶ pairs × 8 bytes ≈ 10 MB a thread at most, where a history
-/// of tens of thousands of observations would otherwise keep gigabytes.
+/// [`EnsembleTarget::log_likelihood_batch`]. A thread keeps every member's outputs over a pass's
+/// pairs: for 10 members of 2 outputs at most 2¹⁶ × 20 × 8 bytes ≈ 10 MB, where single passes
+/// over a history of 15 000 observations took `ofm adapt` to 552 MB (docs/performance.md).
 const PAIRS_PER_GRID: usize = 1 << 16;
 
 /// Buffers of [`EnsembleTarget::log_likelihood_batch`] (one set per thread).
