@@ -192,6 +192,12 @@ fn throwing_files_round_trip_every_command() {
     assert_eq!(top.len(), 5);
     let all: Vec<Suggestion> = suggest(&sg).unwrap();
     assert_eq!(all.len(), 40);
+    // The candidates are scored in parallel: one thread ranks them the same, bit for bit.
+    let one_thread = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    assert_eq!(one_thread.install(|| suggest(&sg)).unwrap(), all);
     for (r, v) in top.iter().enumerate() {
         assert_eq!(v["rank"], r + 1);
         assert_eq!(v["method"], "monte_carlo");

@@ -1,14 +1,15 @@
 //! The `train`, `adapt`, `suggest` and `predict` commands: clap argument structs and `run_*`
 //! functions. `train` and `adapt` return a JSON summary (and write a file); `suggest` and
 //! `predict` write JSON Lines to the writer they are given. Progress goes to stderr only
-//! (`train`'s and `adapt`'s progress bars, off with `--quiet`, hidden when stderr is not a
-//! terminal).
+//! (`train`'s, `adapt`'s and `suggest`'s progress bars, off with `--quiet`, hidden when stderr
+//! is not a terminal).
 
 use super::ByodError;
 use super::data::{Dataset, IdMap, OutcomeRule, Row, Schema};
 use super::files::{AdaptMethod, Posterior, PosteriorFile, TrainedModel};
 use super::spec::Spec;
 use clap::{Args, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
 use ofm_dsl::distributions::Draw;
 use ofm_dsl::model::{DataError, Model, Normalisation, Transition};
 use ofm_dsl::network::{Network, member_rng};
@@ -24,6 +25,7 @@ use ofm_inference::train::{Schedule, TrainConfig, TrainEngine, TrainError, Train
 use rand::RngExt;
 use rand::SeedableRng;
 use rand::rngs::ChaCha8Rng;
+use rayon::prelude::*;
 use serde_json::{Value, json};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -774,6 +776,9 @@ pub struct SuggestArgs {
     /// Seed of the latent draws and the Monte Carlo plan.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// No progress bar on stderr.
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 impl SuggestArgs {
@@ -792,6 +797,7 @@ impl SuggestArgs {
             max_points: None,
             mc_draws: 256,
             seed: 0,
+            quiet: false,
         }
     }
 }
@@ -930,16 +936,35 @@ pub fn suggest(args: &SuggestArgs) -> Result<Vec<Suggestion>, ByodError> {
         mc_draws,
         ..EntropySettings::default()
     };
+    // Each candidate's gain depends on it alone, so they are scored in parallel with the same
+    // results for any thread count; the first error in file order is the one reported.
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(ts.len() as u64)
+    };
+    // The template is a constant known to parse; keep the default style rather than panic.
+    if let Ok(style) = ProgressStyle::with_template(
+        "{bar:30} {pos}/{len} candidates [{elapsed_precise}, eta {eta}]",
+    ) {
+        bar.set_style(style);
+    }
+    let gains: Vec<_> = ts
+        .par_iter()
+        .map(|t| {
+            let gain = belief.information(t, &plan, &settings);
+            bar.inc(1);
+            gain
+        })
+        .collect();
+    bar.finish_and_clear();
     let mut ranked = Vec::with_capacity(ts.len());
-    for (i, (t, row)) in ts.iter().zip(&data.rows).enumerate() {
-        let gain =
-            belief
-                .information(t, &plan, &settings)
-                .map_err(|source| ByodError::Acquisition {
-                    path: data.path.clone(),
-                    line: row.line,
-                    source,
-                })?;
+    for (i, (gain, row)) in gains.into_iter().zip(&data.rows).enumerate() {
+        let gain = gain.map_err(|source| ByodError::Acquisition {
+            path: data.path.clone(),
+            line: row.line,
+            source,
+        })?;
         ranked.push(Suggestion {
             rank: 0,
             index: i,
