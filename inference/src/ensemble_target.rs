@@ -149,12 +149,12 @@ impl<'a, N: Network, L: Likelihood> EnsembleTarget<'a, N, L> {
         out: &mut [f64],
         max_pairs: usize,
     ) {
-        // Each sum starts where `Iterator::sum` starts, at −0.0, as the sums of one pass did.
-        out.iter_mut().for_each(|o| *o = -0.0);
         if range.is_empty() {
-            out.iter_mut().for_each(|o| *o = 0.0);
+            out.fill(0.0);
             return;
         }
+        // Each sum starts where `Iterator::sum` starts, at −0.0, as the sums of one pass did.
+        out.fill(-0.0);
         let per_grid = (max_pairs / out.len().max(1)).max(1);
         for start in range.clone().step_by(per_grid) {
             self.add_grid_log_likelihood(particles, start..(start + per_grid).min(range.end), out);
