@@ -7,8 +7,8 @@
 use num_dual::{Dual64, DualSVec64};
 use ofm_dsl::network::fallback::vjp_by_forward_mode;
 use ofm_dsl::network::{
-    Activation, Batch, BatchGrads, GraphNet, IoDims, Mlp, Network, ObjectCount, Precision,
-    Relation, Sample,
+    Activation, Architecture, Batch, BatchGrads, GraphNet, IoDims, Mlp, Network, ObjectCount,
+    Precision, Relation, Sample,
 };
 use proptest::prelude::*;
 use rand::rngs::ChaCha8Rng;
@@ -510,6 +510,61 @@ fn params_accumulate_and_inputs_are_overwritten() {
     let doubled: Vec<f64> = once.params.iter().map(|v| 2.0 * v).collect();
     assert_close("accumulated params", &g.params, &doubled, 1e-14);
     assert_eq!(g.latents, once.latents);
+}
+
+/// `vjp_batch_inputs` writes the input gradients `vjp_batch` writes, bit for bit, and leaves
+/// `grads.params` as it was: for the MLP's own pass (both precisions, with and without the
+/// latent re-injected, a batch past one vector of columns) and the graph network's default.
+#[test]
+fn input_only_adjoint_writes_the_full_adjoints_inputs_and_leaves_params_alone() {
+    let mut r = rng(19);
+    let dims = throwing_dims();
+    let mut cases: Vec<(String, Architecture)> = Vec::new();
+    for precision in [Precision::F64, Precision::F32] {
+        for reinject in [false, true] {
+            let mut net = Mlp::new([16, 64]).relu().gradient_precision(precision);
+            if reinject {
+                net = net.reinject_latents();
+            }
+            net.bind(&dims).unwrap();
+            cases.push((format!("mlp {precision:?} reinject={reinject}"), net.into()));
+        }
+    }
+    let graph = stacking_net(2, 2, Relation::AboveToBelow, Activation::Tanh);
+    cases.push(("graph".into(), graph.into()));
+    for (what, net) in cases {
+        let io = net.io();
+        let counts: &[usize] = if io.objects == dims.objects {
+            &[1]
+        } else {
+            &[2, 5, 3]
+        };
+        let p = params_for(&net, &mut r);
+        let b = batch_for(&io, 37, counts, &mut r);
+        let cot = uniform(&mut r, io.outputs * b.len(), 1.0);
+        let full = adjoint(&net, &p, &b, &cot);
+        let mut got = BatchGrads::zeros(p.len(), &b);
+        got.params.iter_mut().for_each(|v| *v = 7.0);
+        got.latents.iter_mut().for_each(|v| *v = 99.0);
+        net.vjp_batch_inputs(&p, &b, |_, d| d.copy_from_slice(&cot), &mut got);
+        assert!(
+            got.params.iter().all(|&v| v == 7.0),
+            "{what}: params touched"
+        );
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got.latents), bits(&full.latents), "{what}: latents");
+        assert_eq!(bits(&got.globals), bits(&full.globals), "{what}: globals");
+        assert_eq!(bits(&got.objects), bits(&full.objects), "{what}: objects");
+        // An empty parameter gradient is allowed.
+        let mut bare = BatchGrads::zeros(0, &b);
+        net.vjp_batch_inputs(&p, &b, |_, d| d.copy_from_slice(&cot), &mut bare);
+        assert!(bare.params.is_empty(), "{what}");
+        assert_eq!(
+            bits(&bare.latents),
+            bits(&full.latents),
+            "{what}: latents, no params"
+        );
+    }
 }
 
 // ---------------------------------------------------------------- stacking graph network

@@ -91,6 +91,9 @@ pub fn adapt_vi<N: Network, L: Likelihood>(
     if settings.anneal_steps > 0 {
         let mut annealed = config_with_rate(&engine, settings.anneal_factor)?;
         annealed.batch_size = engine.config().batch_size;
+        // Its members' noise buffers hold a draw per data point and sample: freed before the
+        // annealed engine allocates its own.
+        drop(engine);
         let slow = TrainEngine::adaptation(model, data, new_object, annealed)?;
         state = Runner::new(&slow)
             .max_steps(settings.anneal_steps as u64)

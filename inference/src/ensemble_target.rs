@@ -287,11 +287,11 @@ impl<N: Network, L: Likelihood> LatentTarget for EnsembleTarget<'_, N, L> {
         // Per member: log p_{m,t} and ∂ log p_{m,t}/∂(latent rows) from one adjoint pass.
         let mut lp = vec![0.0; m * n];
         let mut dz = vec![vec![0.0; batch.latents.len()]; m];
-        let mut grads = BatchGrads::zeros(net.n_params(), &batch);
+        let mut grads = BatchGrads::zeros(0, &batch);
         let mut g = vec![0.0; n_out];
         for k in 0..m {
-            grads.reset(net.n_params(), &batch);
-            net.vjp_batch(
+            grads.reset_inputs(&batch);
+            net.vjp_batch_inputs(
                 self.model.member_params(k),
                 &batch,
                 |out, d_out| {
@@ -339,32 +339,40 @@ mod tests {
     use super::*;
     use ofm_dsl::prelude::*;
 
+    /// A throwing-shaped model: a 2-d latent, two observed inputs, a Gaussian head.
+    fn throwing_like(members: usize, net: Mlp, seed: u64) -> Model<Mlp, Gaussian> {
+        Model::builder()
+            .objects(Latents::per_object(2).prior(Prior::standard()))
+            .observed(Features::new(&["angle", "spin"]))
+            .dynamics(Ensemble::of(members, net))
+            .outcome(Gaussian::heteroscedastic().min_scale(0.1))
+            .seed(seed)
+            .build()
+            .unwrap()
+    }
+
+    /// `n` transitions of object 0.
+    fn throws(n: usize) -> Vec<Transition> {
+        (0..n)
+            .map(|i| Transition {
+                objects: vec![0],
+                object_features: vec![],
+                globals: vec![0.3 * i as f64 - 1.0, 0.5 - 0.2 * i as f64],
+                outcome: 0.4 * i as f64 - 1.2,
+            })
+            .collect()
+    }
+
     /// The batched likelihood (grid pass, one-pass mixture) equals the generic per-observation
     /// likelihood summed over the range, in both forward precisions.
     #[test]
     fn batched_likelihood_equals_the_generic_one() {
         for precision in [Precision::F64, Precision::F32] {
-            let model = Model::builder()
-                .objects(Latents::per_object(2).prior(Prior::standard()))
-                .observed(Features::new(&["angle", "spin"]))
-                .dynamics(Ensemble::of(
-                    4,
-                    Mlp::new([16, 24])
-                        .reinject_latents()
-                        .forward_precision(precision),
-                ))
-                .outcome(Gaussian::heteroscedastic().min_scale(0.1))
-                .seed(3)
-                .build()
-                .unwrap();
-            let data: Vec<Transition> = (0..7)
-                .map(|i| Transition {
-                    objects: vec![0],
-                    object_features: vec![],
-                    globals: vec![0.3 * i as f64 - 1.0, 0.5 - 0.2 * i as f64],
-                    outcome: 0.4 * i as f64 - 1.2,
-                })
-                .collect();
+            let net = Mlp::new([16, 24])
+                .reinject_latents()
+                .forward_precision(precision);
+            let model = throwing_like(4, net, 3);
+            let data = throws(7);
             let target = EnsembleTarget::new(&model, &data, 0).unwrap();
             // 21 particles: a full 16-lane block of the fused kernel and a partial one.
             let particles: Vec<f64> = (0..42)
@@ -397,6 +405,42 @@ mod tests {
                     (g - want).abs() <= tol * want.abs().max(1.0),
                     "{precision:?} particle {p}: {g} vs {want}"
                 );
+            }
+        }
+    }
+
+    /// MALA's value and gradient over a history (one input-only adjoint pass per member, then
+    /// the mixture's weights) equal num-dual forward mode through the generic posterior. The
+    /// same products summed in another order: 1e-10 relative.
+    #[test]
+    fn posterior_gradient_equals_forward_mode_through_the_generic_posterior() {
+        struct Generic<'a, 'm>(&'a EnsembleTarget<'m, Mlp, Gaussian>, usize);
+        impl crate::target::GenericObjective for Generic<'_, '_> {
+            fn eval<D: Scalar>(&self, z: &[D]) -> D {
+                let mut acc = self.0.log_prior(z);
+                for t in 0..self.1 {
+                    acc += self.0.log_likelihood(z, t);
+                }
+                acc
+            }
+        }
+        let model = throwing_like(3, Mlp::new([16, 24]).reinject_latents(), 4);
+        let data = throws(6);
+        let target = EnsembleTarget::new(&model, &data, 0).unwrap();
+        for z in [[0.3, -0.7], [-1.2, 0.4], [0.0, 1.5]] {
+            for n in [0, 1, 6] {
+                let (v, g) = target.log_posterior_and_grad(&z, n);
+                let (want_v, want_g) = crate::target::value_and_gradient(&Generic(&target, n), &z);
+                assert!(
+                    (v - want_v).abs() <= 1e-10 * want_v.abs().max(1.0),
+                    "{z:?} {n}"
+                );
+                for (a, b) in g.iter().zip(&want_g) {
+                    assert!(
+                        (a - b).abs() <= 1e-10 * b.abs().max(1.0),
+                        "{z:?} {n}: {a} vs {b}"
+                    );
+                }
             }
         }
     }

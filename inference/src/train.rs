@@ -309,6 +309,8 @@ pub struct TrainEngine<'a, N, L> {
     config: TrainConfig,
     /// One workspace per member (locked only by the thread running that member).
     work: Vec<Mutex<MemberWork>>,
+    /// [`ROWS_PER_PASS`], which the tests lower.
+    rows_per_pass: usize,
 }
 
 impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
@@ -375,6 +377,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
             trainable,
             config,
             work: (0..model.n_members()).map(|_| Mutex::default()).collect(),
+            rows_per_pass: ROWS_PER_PASS,
         })
     }
 
@@ -475,7 +478,10 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
     }
 
     /// Runs one member's pass, forward + adjoint, on the minibatch and noise in `w`, with
-    /// q's means and standard deviations `q_std`.
+    /// q's means and standard deviations `q_std`. A minibatch of more than [`ROWS_PER_PASS`]
+    /// rows (a full-batch VI fit of a long history) runs a whole number of data points at a
+    /// time, so that the pass's buffers stay the same size however much data there is; with θ
+    /// frozen the adjoint skips dL/dθ.
     fn member_pass(&self, params: &[f64], q_mean: &[f64], q_std: &[f64], w: &mut MemberWork) {
         let d = self.model.latent_dim();
         let s_count = self.config.latent_samples;
@@ -497,62 +503,71 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
             // First use: a defaulted batch has no sizes yet.
             *batch = Batch::for_dims(&net.io());
         }
-        batch.clear();
-        ys.clear();
-        // Written straight into the batch's rows a value at a time (the buffers keep their
-        // capacity from step to step): a row is a few values, for which `extend_from_slice`'s
-        // call to `memcpy` cost more than the copy.
-        let (mut eps_at, mut end) = (0, 0);
-        for &t in batch_idx.iter() {
-            let objs = self.data.objects_of(t);
-            let (globals, features) = (self.data.globals_of(t), self.data.features_of(t));
-            let y = self.data.outcomes[t];
-            for _ in 0..s_count {
-                ys.push(y);
-                globals.iter().for_each(|&v| batch.globals.push(v));
-                features.iter().for_each(|&v| batch.objects.push(v));
-                for &k in objs {
-                    for j in k * d..(k + 1) * d {
-                        batch.latents.push(q_mean[j] + q_std[j] * eps[eps_at]);
-                        eps_at += 1;
-                    }
-                }
-                end += objs.len();
-                batch.offsets.push(end);
-            }
-        }
         let scale = self.data.len() as f64 / batch_idx.len() as f64 / s_count as f64;
-        grads.reset(params.len(), batch);
+        let train_theta = self.config.train_theta;
+        if train_theta {
+            grads.params.clear();
+            grads.params.resize(params.len(), 0.0);
+        }
         *loss = 0.0;
-        net.vjp_batch(
-            params,
-            batch,
-            |out, d_out| {
-                *loss = -scale * outcome.log_likelihood_and_grad_rows(out, ys, d_out);
-                d_out.iter_mut().for_each(|x| *x *= -scale);
-            },
-            grads,
-        );
         d_mean.clear();
         d_mean.resize(q_mean.len(), 0.0);
         d_log_std.clear();
         d_log_std.resize(q_mean.len(), 0.0);
-        // grads.latents and ε run in the order the batch was built in.
-        let mut at = 0;
-        for &t in batch_idx.iter() {
-            let objs = self.data.objects_of(t);
-            for _ in 0..s_count {
-                for &k in objs {
-                    for j in k * d..(k + 1) * d {
-                        let (dz, e) = (grads.latents[at], eps[at]);
-                        d_mean[j] += dz;
-                        d_log_std[j] += dz * q_std[j] * e;
-                        at += 1;
+        let mut eps_at = 0;
+        for points in batch_idx.chunks((self.rows_per_pass / s_count).max(1)) {
+            batch.clear();
+            ys.clear();
+            let pass_start = eps_at;
+            // Written straight into the batch's rows a value at a time (the buffers keep their
+            // capacity from step to step): a row is a few values, for which
+            // `extend_from_slice`'s call to `memcpy` cost more than the copy.
+            let mut end = 0;
+            for &t in points {
+                let objs = self.data.objects_of(t);
+                let (globals, features) = (self.data.globals_of(t), self.data.features_of(t));
+                let y = self.data.outcomes[t];
+                for _ in 0..s_count {
+                    ys.push(y);
+                    globals.iter().for_each(|&v| batch.globals.push(v));
+                    features.iter().for_each(|&v| batch.objects.push(v));
+                    for &k in objs {
+                        for j in k * d..(k + 1) * d {
+                            batch.latents.push(q_mean[j] + q_std[j] * eps[eps_at]);
+                            eps_at += 1;
+                        }
+                    }
+                    end += objs.len();
+                    batch.offsets.push(end);
+                }
+            }
+            grads.reset_inputs(batch);
+            let cotangent = |out: &[f64], d_out: &mut [f64]| {
+                *loss += -scale * outcome.log_likelihood_and_grad_rows(out, ys, d_out);
+                d_out.iter_mut().for_each(|x| *x *= -scale);
+            };
+            if train_theta {
+                net.vjp_batch(params, batch, cotangent, grads);
+            } else {
+                net.vjp_batch_inputs(params, batch, cotangent, grads);
+            }
+            // grads.latents and ε run in the order the batch was built in.
+            let mut at = 0;
+            for &t in points {
+                let objs = self.data.objects_of(t);
+                for _ in 0..s_count {
+                    for &k in objs {
+                        for j in k * d..(k + 1) * d {
+                            let (dz, e) = (grads.latents[at], eps[pass_start + at]);
+                            d_mean[j] += dz;
+                            d_log_std[j] += dz * q_std[j] * e;
+                            at += 1;
+                        }
                     }
                 }
             }
         }
-        *bad_theta = if self.config.train_theta {
+        *bad_theta = if train_theta {
             first_non_finite(&grads.params)
         } else {
             None
@@ -688,6 +703,11 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
 
 /// Validation points per pass of [`TrainEngine::validation_nlpd`].
 const VALIDATION_CHUNK: usize = 1024;
+
+/// The most rows (data points × latent samples) one member pass hands the network at once,
+/// unless a single data point's samples are more. A training step's minibatch (16 × 10 rows by
+/// default) and the paper's adaptation fits stay within one pass, so their sums run as before.
+pub const ROWS_PER_PASS: usize = 2048;
 
 impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
     type State = TrainState;
@@ -850,28 +870,40 @@ pub fn train<N: Network, L: Likelihood>(
 mod tests {
     use super::*;
     use ofm_dsl::prelude::*;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicUsize, Ordering};
 
-    /// The validation metric does not depend on how many points a pass takes: the draws run in
-    /// the same order and each point's mixture sees the same densities. Per-row network outputs
-    /// do not depend on the batch around them beyond rounding, hence the 1e-12 relative.
-    #[test]
-    fn validation_nlpd_does_not_depend_on_the_chunk_size() {
-        let model = Model::builder()
+    /// Three members of `net` over a 2-d latent and one observed input.
+    fn small_model<N: Network>(net: N) -> Model<N, Gaussian> {
+        Model::builder()
             .objects(Latents::per_object(2))
             .observed(Features::new(&["a"]))
-            .dynamics(Ensemble::of(3, Mlp::new([8]).reinject_latents()))
+            .dynamics(Ensemble::of(3, net))
             .outcome(Gaussian::heteroscedastic().min_scale(0.1))
             .seed(5)
             .build()
-            .unwrap();
-        let data: Vec<Transition> = (0..40)
+            .unwrap()
+    }
+
+    /// 40 transitions, ten of each of four objects.
+    fn four_objects() -> Vec<Transition> {
+        (0..40)
             .map(|i| Transition {
                 objects: vec![i % 4],
                 object_features: vec![],
                 globals: vec![(i as f64 * 0.37).sin()],
                 outcome: (i as f64 * 0.11).cos(),
             })
-            .collect();
+            .collect()
+    }
+
+    /// The validation metric does not depend on how many points a pass takes: the draws run in
+    /// the same order and each point's mixture sees the same densities. Per-row network outputs
+    /// do not depend on the batch around them beyond rounding, hence the 1e-12 relative.
+    #[test]
+    fn validation_nlpd_does_not_depend_on_the_chunk_size() {
+        let model = small_model(Mlp::new([8]).reinject_latents());
+        let data = four_objects();
         let engine = TrainEngine::new(&model, &data[..20], 4, TrainConfig::default())
             .unwrap()
             .with_validation(&data[20..])
@@ -890,5 +922,143 @@ mod tests {
             );
         }
         assert_eq!(engine.validation_nlpd(&state), Some(whole));
+    }
+
+    /// An MLP that records the largest batch its adjoint passes were handed and how many of
+    /// them computed dL/dθ.
+    #[derive(Clone, Debug)]
+    struct Recording {
+        net: Mlp,
+        largest: Arc<AtomicUsize>,
+        full_adjoints: Arc<AtomicUsize>,
+    }
+
+    impl Network for Recording {
+        fn io(&self) -> IoDims {
+            self.net.io()
+        }
+        fn bind(&mut self, model: &IoDims) -> Result<(), ofm_dsl::network::BindError> {
+            self.net.bind(model)
+        }
+        fn layout(&self) -> ofm_dsl::network::ParamLayout {
+            self.net.layout()
+        }
+        fn init<R: rand::Rng + ?Sized>(&self, rng: &mut R) -> Vec<f64> {
+            self.net.init(rng)
+        }
+        fn forward<D: ofm_dsl::scalar::Scalar>(
+            &self,
+            params: &[D],
+            sample: &ofm_dsl::network::Sample<'_, D>,
+        ) -> Vec<D> {
+            self.net.forward(params, sample)
+        }
+        fn vjp_batch<F>(&self, params: &[f64], batch: &Batch, cotangent: F, grads: &mut BatchGrads)
+        where
+            F: FnMut(&[f64], &mut [f64]),
+        {
+            self.largest.fetch_max(batch.len(), Ordering::Relaxed);
+            self.full_adjoints.fetch_add(1, Ordering::Relaxed);
+            self.net.vjp_batch(params, batch, cotangent, grads)
+        }
+        fn vjp_batch_inputs<F>(
+            &self,
+            params: &[f64],
+            batch: &Batch,
+            cotangent: F,
+            grads: &mut BatchGrads,
+        ) where
+            F: FnMut(&[f64], &mut [f64]),
+        {
+            self.largest.fetch_max(batch.len(), Ordering::Relaxed);
+            self.net.vjp_batch_inputs(params, batch, cotangent, grads)
+        }
+    }
+
+    /// A member pass over more rows than [`ROWS_PER_PASS`] runs whole data points at a time
+    /// and gives what one pass over all of them gives: the latents' gradients add up in the
+    /// same order (the same bits: a row's adjoint does not depend on the batch around it), the
+    /// loss and θ's gradient are sums split differently (1e-12 relative). With θ frozen the
+    /// adjoint never computes dL/dθ.
+    #[test]
+    fn member_passes_run_bounded_batches_with_the_one_pass_results() {
+        let largest = Arc::new(AtomicUsize::new(0));
+        let full_adjoints = Arc::new(AtomicUsize::new(0));
+        let net = Recording {
+            net: Mlp::new([8]).reinject_latents(),
+            largest: largest.clone(),
+            full_adjoints: full_adjoints.clone(),
+        };
+        let model = small_model(net);
+        let data = four_objects();
+        let close = |a: &[f64], b: &[f64], what: &str| {
+            for (x, y) in a.iter().zip(b) {
+                assert!(
+                    (x - y).abs() <= 1e-12 * y.abs().max(1.0),
+                    "{what}: {x} vs {y}"
+                );
+            }
+        };
+        let adaptation = TrainConfig {
+            batch_size: usize::MAX,
+            latent_samples: 16,
+            ..TrainConfig::default()
+        };
+        let training = TrainConfig {
+            batch_size: usize::MAX,
+            ..TrainConfig::default()
+        };
+        for (frozen, config) in [(true, adaptation), (false, training)] {
+            let engine = |rows: usize| {
+                let mut e = if frozen {
+                    TrainEngine::adaptation(&model, &data, 3, config.clone())
+                } else {
+                    TrainEngine::new(&model, &data, 4, config.clone())
+                }
+                .unwrap();
+                e.rows_per_pass = rows;
+                e
+            };
+            let (one_pass, bounded) = (engine(usize::MAX), engine(3 * config.latent_samples + 1));
+            let (mut a, mut b) = (one_pass.init_state(), bounded.init_state());
+            largest.store(0, Ordering::Relaxed);
+            full_adjoints.store(0, Ordering::Relaxed);
+            for _ in 0..4 {
+                let (ra, rb) = (
+                    one_pass.step(&mut a).unwrap(),
+                    bounded.step(&mut b).unwrap(),
+                );
+                close(
+                    &[rb.loss_theta, rb.loss_z],
+                    &[ra.loss_theta, ra.loss_z],
+                    "loss",
+                );
+                if frozen {
+                    assert_eq!(b.q_mean, a.q_mean);
+                    assert_eq!(b.q_log_std, a.q_log_std);
+                } else {
+                    close(&b.q_mean, &a.q_mean, "q mean");
+                    close(&b.q_log_std, &a.q_log_std, "q log std");
+                    for (pb, pa) in b.members.iter().zip(&a.members) {
+                        close(pb, pa, "θ");
+                    }
+                }
+            }
+            // The one-pass engine handed over all 40 points' rows; the bounded one, 3 points.
+            assert_eq!(largest.load(Ordering::Relaxed), 40 * config.latent_samples);
+            let seen_full = full_adjoints.load(Ordering::Relaxed);
+            let (mut a, mut b) = (one_pass.init_state(), bounded.init_state());
+            largest.store(0, Ordering::Relaxed);
+            one_pass.step(&mut a).unwrap();
+            bounded.step(&mut b).unwrap();
+            largest.store(0, Ordering::Relaxed);
+            bounded.step(&mut b).unwrap();
+            assert_eq!(largest.load(Ordering::Relaxed), 3 * config.latent_samples);
+            if frozen {
+                assert_eq!(seen_full, 0, "θ frozen: no adjoint computed dL/dθ");
+            } else {
+                assert!(seen_full > 0);
+            }
+        }
     }
 }

@@ -124,6 +124,21 @@ impl Network for Architecture {
             Architecture::Graph(n) => n.vjp_batch(params, batch, cotangent, grads),
         }
     }
+
+    fn vjp_batch_inputs<F>(
+        &self,
+        params: &[f64],
+        batch: &Batch,
+        cotangent: F,
+        grads: &mut BatchGrads,
+    ) where
+        F: FnMut(&[f64], &mut [f64]),
+    {
+        match self {
+            Architecture::Mlp(n) => n.vjp_batch_inputs(params, batch, cotangent, grads),
+            Architecture::Graph(n) => n.vjp_batch_inputs(params, batch, cotangent, grads),
+        }
+    }
 }
 
 #[cfg(test)]

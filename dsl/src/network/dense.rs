@@ -97,24 +97,26 @@ impl Dense {
     }
 
     /// Batched adjoint for the batch `x` (`inputs × n`) and output cotangent `dz`
-    /// (`outputs × n`): adds `dz·xᵀ` to the weight gradient and the row sums of `dz` to the bias
-    /// gradient in `dparams` (this layer's slice), and, if `dx` is given, writes (or adds, when
-    /// `accumulate_dx`) `Wᵀ·dz` into it (`inputs × n`).
+    /// (`outputs × n`): if `dparams` (this layer's slice) is given, adds `dz·xᵀ` to its weight
+    /// gradient and the row sums of `dz` to its bias gradient, and, if `dx` is given, writes
+    /// (or adds, when `accumulate_dx`) `Wᵀ·dz` into it (`inputs × n`).
     pub(crate) fn backward_batch<T: Real>(
         &self,
         params: &[T],
         n: usize,
         x: &[T],
         dz: &[T],
-        dparams: &mut [T],
+        dparams: Option<&mut [T]>,
         dx: Option<&mut [T]>,
         accumulate_dx: bool,
         dx_epilogue: Epilogue<'_, T>,
     ) {
         let (din, dout) = (self.inputs, self.outputs);
-        let (dw, db) = dparams[..self.n_params()].split_at_mut(dout * din);
-        kernel::gemm_abt(dout, din, n, &dz[..dout * n], &x[..din * n], dw, din);
-        kernel::add_row_sums(&dz[..dout * n], n, db);
+        if let Some(dparams) = dparams {
+            let (dw, db) = dparams[..self.n_params()].split_at_mut(dout * din);
+            kernel::gemm_abt(dout, din, n, &dz[..dout * n], &x[..din * n], dw, din);
+            kernel::add_row_sums(&dz[..dout * n], n, db);
+        }
         if let Some(dx) = dx {
             let wt = kernel::Strided::transposed(self.weights(params), din);
             blocked::gemm(din, n, dout, wt, dz, dx, accumulate_dx, dx_epilogue);
@@ -223,15 +225,15 @@ impl Stack<'_> {
     }
 
     /// Adjoint of [`forward`](Stack::forward) for the output cotangent `dout`
-    /// (`outputs × n`): adds parameter gradients into `dparams` (the whole flat vector),
-    /// writes (or adds, when `accumulate_dx`) the input cotangent into `dx` if given, and adds
-    /// the cotangent of the `extra` rows into `dextra`.
+    /// (`outputs × n`): adds parameter gradients into `dparams` (the whole flat vector) if
+    /// given, writes (or adds, when `accumulate_dx`) the input cotangent into `dx` if given,
+    /// and adds the cotangent of the `extra` rows into `dextra`.
     pub fn backward<T: Real>(
         &self,
         params: &[T],
         tape: &mut Tape<T>,
         dout: &[T],
-        dparams: &mut [T],
+        mut dparams: Option<&mut [T]>,
         dx: Option<&mut [T]>,
         accumulate_dx: bool,
         dextra: &mut [T],
@@ -292,7 +294,7 @@ impl Stack<'_> {
                     n,
                     &xs[l],
                     g,
-                    &mut dparams[range],
+                    dparams.as_deref_mut().map(|d| &mut d[range]),
                     Some(gx),
                     false,
                     epilogue,
@@ -312,7 +314,7 @@ impl Stack<'_> {
                     n,
                     &xs[0],
                     g,
-                    &mut dparams[range],
+                    dparams.as_deref_mut().map(|d| &mut d[range]),
                     dx.as_deref_mut(),
                     accumulate_dx,
                     Epilogue::Store,
@@ -370,7 +372,7 @@ mod tests {
             n,
             &x,
             &dz,
-            &mut dp,
+            Some(&mut dp),
             Some(&mut dx),
             false,
             Epilogue::Store,

@@ -843,14 +843,49 @@ impl Network for Mlp {
     where
         F: FnMut(&[f64], &mut [f64]),
     {
+        self.adjoint_in_precision(params, batch, cotangent, grads, true);
+    }
+
+    /// The adjoint pass without the weight-gradient products (a third of its multiply–adds).
+    fn vjp_batch_inputs<F>(
+        &self,
+        params: &[f64],
+        batch: &Batch,
+        cotangent: F,
+        grads: &mut BatchGrads,
+    ) where
+        F: FnMut(&[f64], &mut [f64]),
+    {
+        self.adjoint_in_precision(params, batch, cotangent, grads, false);
+    }
+}
+
+impl Mlp {
+    /// [`Network::vjp_batch`] in the gradient precision; with `with_params` false it is
+    /// [`Network::vjp_batch_inputs`] and leaves `grads.params` alone.
+    fn adjoint_in_precision<F>(
+        &self,
+        params: &[f64],
+        batch: &Batch,
+        cotangent: F,
+        grads: &mut BatchGrads,
+        with_params: bool,
+    ) where
+        F: FnMut(&[f64], &mut [f64]),
+    {
         with_scratch(|s| match self.gradient_precision {
             Precision::F64 => {
                 let mut dparams = std::mem::take(&mut grads.params);
-                self.adjoint(params, batch, cotangent, &mut dparams, grads, &mut s.batch);
+                let wanted = with_params.then_some(&mut dparams[..]);
+                self.adjoint(params, batch, cotangent, wanted, grads, &mut s.batch);
                 grads.params = dparams;
             }
             Precision::F32 => {
                 kernel::round_to_f32(params, &mut s.params32);
+                if !with_params {
+                    self.adjoint(&s.params32, batch, cotangent, None, grads, &mut s.batch32);
+                    return;
+                }
                 s.dparams32.clear();
                 s.dparams32.resize(params.len(), 0.0);
                 let mut dparams = std::mem::take(&mut s.dparams32);
@@ -858,7 +893,7 @@ impl Network for Mlp {
                     &s.params32,
                     batch,
                     cotangent,
-                    &mut dparams,
+                    Some(&mut dparams),
                     grads,
                     &mut s.batch32,
                 );
@@ -869,9 +904,7 @@ impl Network for Mlp {
             }
         });
     }
-}
 
-impl Mlp {
     /// [`Network::forward_latent_grid`] with the outputs in `O`.
     fn latent_grid_into<O: Real>(&self, params: &[f64], grid: &LatentGrid<'_>, out: &mut Vec<O>) {
         with_scratch(|s| {
@@ -894,14 +927,14 @@ impl Mlp {
         });
     }
 
-    /// [`Network::vjp_batch`] in `T`: adds dL/dθ into `dparams` and writes the input
+    /// [`Network::vjp_batch`] in `T`: adds dL/dθ into `dparams` if given and writes the input
     /// cotangents into `grads` (its `params` field is left alone).
     fn adjoint<T: Real, F>(
         &self,
         params: &[T],
         batch: &Batch,
         mut cotangent: F,
-        dparams: &mut [T],
+        dparams: Option<&mut [T]>,
         grads: &mut BatchGrads,
         s: &mut PassScratch<T>,
     ) where

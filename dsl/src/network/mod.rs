@@ -328,15 +328,22 @@ impl BatchGrads {
 
     /// Resizes for `batch` and zeroes everything, keeping allocations.
     pub fn reset(&mut self, n_params: usize, batch: &Batch) {
-        fn fill(v: &mut Vec<f64>, n: usize) {
-            v.clear();
-            v.resize(n, 0.0);
-        }
-        fill(&mut self.params, n_params);
-        fill(&mut self.latents, batch.latents.len());
-        fill(&mut self.globals, batch.globals.len());
-        fill(&mut self.objects, batch.objects.len());
+        zero_resized(&mut self.params, n_params);
+        self.reset_inputs(batch);
     }
+
+    /// Resizes the input gradients for `batch` and zeroes them, leaving `params` as it is (so
+    /// that parameter gradients can accumulate over several batches).
+    pub fn reset_inputs(&mut self, batch: &Batch) {
+        zero_resized(&mut self.latents, batch.latents.len());
+        zero_resized(&mut self.globals, batch.globals.len());
+        zero_resized(&mut self.objects, batch.objects.len());
+    }
+}
+
+fn zero_resized(v: &mut Vec<f64>, n: usize) {
+    v.clear();
+    v.resize(n, 0.0);
 }
 
 /// A named block of a flat parameter vector (a weight matrix or a bias).
@@ -498,6 +505,27 @@ pub trait Network: Clone + Debug + Send + Sync {
         F: FnMut(&[f64], &mut [f64]),
     {
         crate::network::fallback::vjp_by_forward_mode(self, params, batch, cotangent, grads)
+    }
+
+    /// [`vjp_batch`](Network::vjp_batch) for the inputs only: writes dL/d(inputs) into `grads`,
+    /// the same values `vjp_batch` writes, and leaves `grads.params` alone (it may be empty).
+    /// For passes with θ frozen (adapting a new object by VI, MALA's gradient over a history),
+    /// which would throw dL/dθ away.
+    ///
+    /// The default runs `vjp_batch` into a zeroed parameter gradient of its own; the MLP
+    /// overrides it to skip the weight-gradient products.
+    fn vjp_batch_inputs<F>(
+        &self,
+        params: &[f64],
+        batch: &Batch,
+        cotangent: F,
+        grads: &mut BatchGrads,
+    ) where
+        F: FnMut(&[f64], &mut [f64]),
+    {
+        let kept = std::mem::replace(&mut grads.params, vec![0.0; self.n_params()]);
+        self.vjp_batch(params, batch, cotangent, grads);
+        grads.params = kept;
     }
 }
 
