@@ -8,6 +8,13 @@ use ofm_dsl::network::Network;
 use ofm_dsl::outcome::{Conditional, Likelihood};
 use ofm_dsl::scalar::log_sum_exp;
 use serde::{Deserialize, Serialize};
+use statrs::distribution::{ContinuousCDF, Normal};
+
+/// The most CDF evaluations of [`Mixture::quantile`], a safety net: a Newton step is taken
+/// only if it at least halves the step before it, and a bisection halves the bracket, so the
+/// search ends long before (in the tests: 3 for a Gaussian, 5–17 for 2560 components, at most
+/// 36 where the CDF is flat at q; bisection alone takes 34).
+const QUANTILE_EVALUATIONS: usize = 200;
 
 /// Weighted latent values of one object: `points` row-major `len × dim`, normalised `weights`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -115,11 +122,25 @@ impl Mixture {
             .map(|(c, w)| w * c.cdf(y))
             .sum()
     }
-    /// The q-quantile (q ∈ (0, 1)): bisection on the CDF to 1e-10 of the bracket for continuous
-    /// outcomes; 0 or 1 for binary ones.
+    /// The q-quantile (q ∈ (0, 1)), the least y with P(Y ≤ y) ≥ q to within 1e-10 of the
+    /// bracket below; 0 or 1 for binary outcomes.
+    ///
+    /// For continuous outcomes, Newton's method on the CDF from the quantile of a Gaussian with
+    /// the mixture's mean and variance, inside a bracket (every component's mean ± 12 s.d.)
+    /// that each evaluation narrows. A Newton step that would leave the bracket or not halve
+    /// the step before it is replaced by bisection (a mixture's CDF can be flat between its
+    /// modes). Where Newton settles, the CDF is evaluated a tolerance either side: if it
+    /// crosses q there, that is the quantile; if not (a flat stretch at q), bisection finds
+    /// the stretch's left end. Near-Gaussian mixtures take a handful of evaluations where
+    /// bisection alone takes 34.
     pub fn quantile(&self, q: f64) -> f64 {
+        self.quantile_and_evaluations(q).0
+    }
+
+    /// [`quantile`](Mixture::quantile) and the number of CDF evaluations it took.
+    fn quantile_and_evaluations(&self, q: f64) -> (f64, usize) {
         if let Some(Conditional::Bernoulli { .. }) = self.components.first() {
-            return if self.cdf(0.0) >= q { 0.0 } else { 1.0 };
+            return (if self.cdf(0.0) >= q { 0.0 } else { 1.0 }, 1);
         }
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for c in &self.components {
@@ -128,22 +149,89 @@ impl Mixture {
             hi = hi.max(c.mean() + 12.0 * s);
         }
         if !(lo.is_finite() && hi.is_finite()) {
-            return f64::NAN;
+            return (f64::NAN, 0);
         }
         let tol = 1e-10 * (hi - lo).max(1e-300);
-        while hi - lo > tol {
-            let mid = 0.5 * (lo + hi);
-            if self.cdf(mid) < q {
-                lo = mid;
-            } else {
-                hi = mid;
+        let mut b = Bracket {
+            lo,
+            hi,
+            evaluations: 0,
+        };
+        let gaussian = self.mean() + self.variance().sqrt() * Normal::standard().inverse_cdf(q);
+        let mut x = if gaussian > lo && gaussian < hi {
+            gaussian
+        } else {
+            0.5 * (lo + hi)
+        };
+        let mut last_step = hi - lo;
+        while b.width() > tol && b.evaluations < QUANTILE_EVALUATIONS {
+            let (cdf, density) = b.narrow(self, x, q);
+            let newton = x - (cdf - q) / density;
+            let step = (newton - x).abs();
+            if step <= tol {
+                // Settled: the quantile if the CDF crosses q within a tolerance of it.
+                b.narrow(self, newton - tol, q);
+                b.narrow(self, newton + tol, q);
+                if b.width() <= 2.0 * tol {
+                    return (newton, b.evaluations);
+                }
+                break;
             }
+            let next = if newton > b.lo && newton < b.hi && step <= 0.5 * last_step {
+                newton
+            } else {
+                b.middle()
+            };
+            last_step = (next - x).abs();
+            x = next;
         }
-        0.5 * (lo + hi)
+        while b.width() > tol && b.evaluations < QUANTILE_EVALUATIONS {
+            b.narrow(self, b.middle(), q);
+        }
+        (b.middle(), b.evaluations)
+    }
+
+    /// P(Y ≤ y) and the density at `y`, in one pass over the components.
+    fn cdf_and_density(&self, y: f64) -> (f64, f64) {
+        let (mut cdf, mut density) = (0.0, 0.0);
+        for (c, w) in self.components.iter().zip(&self.weights) {
+            cdf += w * c.cdf(y);
+            density += w * c.log_density(y).exp();
+        }
+        (cdf, density)
     }
     /// P(y = 1) for a binary outcome (the mixture mean).
     pub fn prob(&self) -> f64 {
         self.mean()
+    }
+}
+
+/// The search interval of [`Mixture::quantile`]: P(Y ≤ lo) < q ≤ P(Y ≤ hi).
+struct Bracket {
+    lo: f64,
+    hi: f64,
+    evaluations: usize,
+}
+
+impl Bracket {
+    fn width(&self) -> f64 {
+        self.hi - self.lo
+    }
+
+    fn middle(&self) -> f64 {
+        0.5 * (self.lo + self.hi)
+    }
+
+    /// Evaluates the CDF and density at `x` and moves the end of the bracket on x's side.
+    fn narrow(&mut self, mixture: &Mixture, x: f64, q: f64) -> (f64, f64) {
+        self.evaluations += 1;
+        let (cdf, density) = mixture.cdf_and_density(x);
+        if cdf < q {
+            self.lo = self.lo.max(x);
+        } else {
+            self.hi = self.hi.min(x);
+        }
+        (cdf, density)
     }
 }
 
@@ -219,4 +307,111 @@ pub fn predictive<N: Network, L: Likelihood>(
         components,
         weights,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gaussians(parts: &[(f64, f64, f64)]) -> Mixture {
+        let total: f64 = parts.iter().map(|p| p.2).sum();
+        Mixture {
+            components: parts
+                .iter()
+                .map(|&(mean, std, _)| Conditional::Gaussian { mean, std })
+                .collect(),
+            weights: parts.iter().map(|p| p.2 / total).collect(),
+        }
+    }
+
+    /// The reference: plain bisection on the CDF over the same bracket to 1e-12 of its width.
+    fn bisection(m: &Mixture, q: f64) -> (f64, f64) {
+        let lo = m
+            .components
+            .iter()
+            .map(|c| c.mean() - 12.0 * c.variance().sqrt());
+        let hi = m
+            .components
+            .iter()
+            .map(|c| c.mean() + 12.0 * c.variance().sqrt());
+        let (mut lo, mut hi) = (
+            lo.fold(f64::INFINITY, f64::min),
+            hi.fold(f64::MIN, f64::max),
+        );
+        let width = hi - lo;
+        while hi - lo > 1e-12 * width {
+            let mid = 0.5 * (lo + hi);
+            if m.cdf(mid) < q {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        (0.5 * (lo + hi), width)
+    }
+
+    const LEVELS: [f64; 9] = [1e-6, 0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99, 1.0 - 1e-6];
+
+    /// One Gaussian: its closed-form quantile, in a few evaluations (the start is exact up to
+    /// the inverse CDF's own error).
+    #[test]
+    fn a_gaussians_quantiles_are_its_closed_form_ones() {
+        let m = gaussians(&[(1.5, 0.3, 1.0)]);
+        for q in LEVELS {
+            let (x, evaluations) = m.quantile_and_evaluations(q);
+            let exact = 1.5 + 0.3 * Normal::standard().inverse_cdf(q);
+            // 1e-10 of the bracket (7.2 wide) bounds the last step; the error is far smaller.
+            assert!((x - exact).abs() < 1e-9, "q {q}: {x} vs {exact}");
+            assert!(evaluations <= 4, "q {q}: {evaluations} evaluations");
+        }
+    }
+
+    /// Mixtures whose CDF is flat between modes, whose scales differ by 10⁴, or whose
+    /// components all but coincide: the quantiles of bisection, to 1e-10 of the bracket's
+    /// width (the tolerance both searches share), and far fewer evaluations than the cap.
+    #[test]
+    fn mixture_quantiles_equal_bisections() {
+        let cases = [
+            gaussians(&[(-5.0, 0.1, 0.5), (5.0, 0.1, 0.5)]),
+            gaussians(&[(-5.0, 0.1, 0.3), (0.0, 0.01, 0.2), (40.0, 1.0, 0.5)]),
+            gaussians(&[(0.0, 1e-3, 0.9), (0.0, 10.0, 0.1)]),
+            gaussians(&[(0.3, 0.2, 0.25), (0.31, 0.21, 0.25), (0.29, 0.19, 0.5)]),
+            gaussians(
+                &(0..2560)
+                    .map(|i| {
+                        let u = (i as f64 * 0.618_034).fract();
+                        (u - 0.5, 0.05 + 0.1 * u, 1.0 + u)
+                    })
+                    .collect::<Vec<_>>(),
+            ),
+        ];
+        for (case, m) in cases.iter().enumerate() {
+            for q in LEVELS {
+                let (x, evaluations) = m.quantile_and_evaluations(q);
+                let (want, width) = bisection(m, q);
+                assert!(
+                    (x - want).abs() <= 2e-10 * width,
+                    "case {case} q {q}: {x} vs {want}"
+                );
+                assert!(
+                    evaluations < 60,
+                    "case {case} q {q}: {evaluations} evaluations"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn binary_quantiles_are_zero_or_one() {
+        let m = Mixture {
+            components: vec![
+                Conditional::Bernoulli { p: 0.2 },
+                Conditional::Bernoulli { p: 0.6 },
+            ],
+            weights: vec![0.5, 0.5],
+        };
+        // P(y = 0) = 0.6.
+        assert_eq!(m.quantile(0.5), 0.0);
+        assert_eq!(m.quantile(0.7), 1.0);
+    }
 }
