@@ -237,6 +237,9 @@ fn throwing_files_round_trip_every_command() {
     run_predict(&pr, &mut out).unwrap();
     let preds = lines(&out);
     assert_eq!(preds.len(), 10);
+    // The transitions are predicted in parallel: one thread gives the same bits.
+    let all = predict(&pr).unwrap();
+    assert_eq!(one_thread.install(|| predict(&pr)).unwrap(), all);
     for (i, v) in preds.iter().enumerate() {
         assert_eq!(v["index"], i);
         assert_eq!(v["line"], i + 2);

@@ -1,8 +1,8 @@
 //! The `train`, `adapt`, `suggest` and `predict` commands: clap argument structs and `run_*`
 //! functions. `train` and `adapt` return a JSON summary (and write a file); `suggest` and
 //! `predict` write JSON Lines to the writer they are given. Progress goes to stderr only
-//! (`train`'s, `adapt`'s and `suggest`'s progress bars, off with `--quiet`, hidden when stderr
-//! is not a terminal).
+//! (`train`'s, `adapt`'s, `suggest`'s and `predict`'s progress bars, off with `--quiet`, hidden
+//! when stderr is not a terminal).
 
 use super::ByodError;
 use super::data::{Dataset, IdMap, OutcomeRule, Row, Schema};
@@ -938,17 +938,7 @@ pub fn suggest(args: &SuggestArgs) -> Result<Vec<Suggestion>, ByodError> {
     };
     // Each candidate's gain depends on it alone, so they are scored in parallel with the same
     // results for any thread count; the first error in file order is the one reported.
-    let bar = if args.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(ts.len() as u64)
-    };
-    // The template is a constant known to parse; keep the default style rather than panic.
-    if let Ok(style) = ProgressStyle::with_template(
-        "{bar:30} {pos}/{len} candidates [{elapsed_precise}, eta {eta}]",
-    ) {
-        bar.set_style(style);
-    }
+    let bar = progress_bar(ts.len(), "candidates", args.quiet);
     let gains: Vec<_> = ts
         .par_iter()
         .map(|t| {
@@ -983,6 +973,21 @@ pub fn suggest(args: &SuggestArgs) -> Result<Vec<Suggestion>, ByodError> {
         s.rank = r + 1;
     }
     Ok(ranked)
+}
+
+/// A progress bar on stderr over `len` `items` (hidden with `quiet`; indicatif hides it too
+/// when stderr is not a terminal).
+fn progress_bar(len: usize, items: &str, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len as u64);
+    let template = format!("{{bar:30}} {{pos}}/{{len}} {items} [{{elapsed_precise}}, eta {{eta}}]");
+    // The template's placeholders are fixed; keep the default style rather than panic.
+    if let Ok(style) = ProgressStyle::with_template(&template) {
+        bar.set_style(style);
+    }
+    bar
 }
 
 /// Writes the top `args.k` candidates as JSON Lines (rank, index, line, objects, score —
@@ -1020,6 +1025,9 @@ pub struct PredictArgs {
     /// Seed of the latent draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// No progress bar on stderr.
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 impl PredictArgs {
@@ -1032,6 +1040,7 @@ impl PredictArgs {
             samples: DEFAULT_SAMPLES,
             max_points: DEFAULT_MAX_POINTS,
             seed: 0,
+            quiet: false,
         }
     }
 }
@@ -1171,43 +1180,58 @@ pub fn predict(args: &PredictArgs) -> Result<Vec<Prediction>, ByodError> {
         ("samples", "--samples or --max-points"),
     )?;
     let new_points = points.as_ref().map(|w| (tm.objects.len(), w));
-    let mut predictions = Vec::with_capacity(ts.len());
-    for (i, (t, row)) in ts.iter().zip(&data.rows).enumerate() {
-        // One stream per transition: a line's prediction does not depend on the others.
-        let mut rng = member_rng(args.seed, i as u64);
-        let mix = mixture(&tm.model, t, new_points, samples, &mut rng);
-        let non_finite = |what: &'static str, value: f64| ByodError::NonFinitePrediction {
-            path: data.path.clone(),
-            line: row.line,
-            what,
-            value,
-        };
-        if let Some(c) = mix
-            .components
-            .iter()
-            .find(|c| !(c.mean().is_finite() && c.variance().is_finite()))
-        {
-            return Err(non_finite("component mean", c.mean()));
-        }
-        let mean = mix.mean();
-        let sd = mix.variance().sqrt();
-        if !(mean.is_finite() && sd.is_finite()) {
-            return Err(non_finite(
-                "mean or s.d.",
-                if mean.is_finite() { sd } else { mean },
-            ));
-        }
-        let quantiles = QUANTILES.map(|q| mix.quantile(q));
-        predictions.push(Prediction {
-            index: i,
-            line: row.line,
-            mean,
-            sd,
-            quantiles,
-            observed: row.outcome.map(|y| (y, mix.log_density(y))),
-        });
+    // Each transition draws from a stream of its own, so they are predicted in parallel with
+    // the same results for any thread count; the first error in file order is the one
+    // reported.
+    let bar = progress_bar(ts.len(), "transitions", args.quiet);
+    let predictions: Vec<Result<Prediction, ByodError>> = ts
+        .par_iter()
+        .zip(&data.rows)
+        .enumerate()
+        .map(|(i, (t, row))| {
+            let mut rng = member_rng(args.seed, i as u64);
+            let mix = mixture(&tm.model, t, new_points, samples, &mut rng);
+            let prediction = summarise(i, row, &mix, &data.path);
+            bar.inc(1);
+            prediction
+        })
+        .collect();
+    bar.finish_and_clear();
+    predictions.into_iter().collect()
+}
+
+/// The prediction reported for transition `index` (file line `row.line`) from its mixture,
+/// or which of its values is not finite.
+fn summarise(index: usize, row: &Row, mix: &Mixture, path: &Path) -> Result<Prediction, ByodError> {
+    let non_finite = |what: &'static str, value: f64| ByodError::NonFinitePrediction {
+        path: path.to_path_buf(),
+        line: row.line,
+        what,
+        value,
+    };
+    if let Some(c) = mix
+        .components
+        .iter()
+        .find(|c| !(c.mean().is_finite() && c.variance().is_finite()))
+    {
+        return Err(non_finite("component mean", c.mean()));
     }
-    Ok(predictions)
+    let mean = mix.mean();
+    let sd = mix.variance().sqrt();
+    if !(mean.is_finite() && sd.is_finite()) {
+        return Err(non_finite(
+            "mean or s.d.",
+            if mean.is_finite() { sd } else { mean },
+        ));
+    }
+    Ok(Prediction {
+        index,
+        line: row.line,
+        mean,
+        sd,
+        quantiles: QUANTILES.map(|q| mix.quantile(q)),
+        observed: row.outcome.map(|y| (y, mix.log_density(y))),
+    })
 }
 
 /// Writes one JSON line per transition of `args.data`: index, line, mean, sd, quantiles
