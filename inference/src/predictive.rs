@@ -122,12 +122,12 @@ impl Mixture {
             .map(|(c, w)| w * c.cdf(y))
             .sum()
     }
-    /// The q-quantile (q ∈ (0, 1)), the least y with P(Y ≤ y) ≥ q to within 1e-10 of the
-    /// bracket below; 0 or 1 for binary outcomes.
+    /// The q-quantile (q ∈ (0, 1)): the least y with P(Y ≤ y) ≥ q, to within 1e-10 of the
+    /// width of every component's mean ± 12 s.d.; 0 or 1 for binary outcomes.
     ///
     /// For continuous outcomes, Newton's method on the CDF from the quantile of a Gaussian with
-    /// the mixture's mean and variance, inside a bracket (every component's mean ± 12 s.d.)
-    /// that each evaluation narrows. A Newton step that would leave the bracket or not halve
+    /// the mixture's mean and variance, inside a bracket (that interval at first) that each
+    /// evaluation narrows. A Newton step that would leave the bracket or not halve
     /// the step before it is replaced by bisection (a mixture's CDF can be flat between its
     /// modes). Where Newton settles, the CDF is evaluated a tolerance either side: if it
     /// crosses q there, that is the quantile; if not (a flat stretch at q), bisection finds
