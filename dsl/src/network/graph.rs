@@ -628,8 +628,38 @@ impl Network for GraphNet {
 
     /// Adjoint pass: every layer runs as matrix products over all edges / nodes / samples of the
     /// batch, messages scatter-add to their receivers and gradients gather back.
-    fn vjp_batch<F>(&self, params: &[f64], batch: &Batch, mut cotangent: F, grads: &mut BatchGrads)
+    fn vjp_batch<F>(&self, params: &[f64], batch: &Batch, cotangent: F, grads: &mut BatchGrads)
     where
+        F: FnMut(&[f64], &mut [f64]),
+    {
+        self.adjoint(params, batch, cotangent, grads, true);
+    }
+
+    /// The adjoint pass without the weight-gradient products.
+    fn vjp_batch_inputs<F>(
+        &self,
+        params: &[f64],
+        batch: &Batch,
+        cotangent: F,
+        grads: &mut BatchGrads,
+    ) where
+        F: FnMut(&[f64], &mut [f64]),
+    {
+        self.adjoint(params, batch, cotangent, grads, false);
+    }
+}
+
+impl GraphNet {
+    /// [`Network::vjp_batch`]; with `with_params` false it is [`Network::vjp_batch_inputs`]
+    /// and leaves `grads.params` alone.
+    fn adjoint<F>(
+        &self,
+        params: &[f64],
+        batch: &Batch,
+        mut cotangent: F,
+        grads: &mut BatchGrads,
+        with_params: bool,
+    ) where
         F: FnMut(&[f64], &mut [f64]),
     {
         let plan = self.plan();
@@ -665,7 +695,7 @@ impl Network for GraphNet {
                 params,
                 &mut s.readout,
                 &s.g,
-                Some(&mut grads.params),
+                with_params.then_some(&mut grads.params[..]),
                 Some(dp),
                 false,
                 &mut [],
@@ -697,7 +727,7 @@ impl Network for GraphNet {
                     params,
                     &mut rs.update,
                     &s.dh,
-                    Some(&mut grads.params),
+                    with_params.then_some(&mut grads.params[..]),
                     Some(duin),
                     false,
                     &mut [],
@@ -726,7 +756,7 @@ impl Network for GraphNet {
                     params,
                     &mut rs.message,
                     &s.dm,
-                    Some(&mut grads.params),
+                    with_params.then_some(&mut grads.params[..]),
                     Some(da0),
                     false,
                     &mut [],
@@ -737,9 +767,6 @@ impl Network for GraphNet {
                 }
                 let dz = &s.da0;
                 let w_len = mw1 * 2 * d;
-                let (dw0, db0) = grads.params[first.offset..first.offset + first.dense.n_params()]
-                    .split_at_mut(w_len);
-                kernel::add_row_sums(dz, n_edges, db0);
                 let dpa = zeroed(&mut s.dpa, mw1 * n_nodes);
                 let dpb = zeroed(&mut s.dpb, mw1 * n_nodes);
                 for q in 0..mw1 {
@@ -753,9 +780,15 @@ impl Network for GraphNet {
                         pbq[s.send[e]] += v;
                     }
                 }
-                let h = &s.hs[r][..d * n_nodes];
-                kernel::gemm_abt(mw1, d, n_nodes, dpa, h, dw0, 2 * d);
-                kernel::gemm_abt(mw1, d, n_nodes, dpb, h, &mut dw0[d..], 2 * d);
+                if with_params {
+                    let (dw0, db0) = grads.params
+                        [first.offset..first.offset + first.dense.n_params()]
+                        .split_at_mut(w_len);
+                    kernel::add_row_sums(dz, n_edges, db0);
+                    let h = &s.hs[r][..d * n_nodes];
+                    kernel::gemm_abt(mw1, d, n_nodes, dpa, h, dw0, 2 * d);
+                    kernel::gemm_abt(mw1, d, n_nodes, dpb, h, &mut dw0[d..], 2 * d);
+                }
                 let w0 = &params[first.offset..first.offset + w_len];
                 let wa = kernel::Strided::transposed(w0, 2 * d);
                 blocked::gemm(d, n_nodes, mw1, wa, dpa, dh_prev, true, Epilogue::Store);

@@ -512,8 +512,8 @@ pub trait Network: Clone + Debug + Send + Sync {
     /// For passes with θ frozen (adapting a new object by VI, MALA's gradient over a history),
     /// which would throw dL/dθ away.
     ///
-    /// The default runs `vjp_batch` into a zeroed parameter gradient of its own; the MLP
-    /// overrides it to skip the weight-gradient products.
+    /// The default runs `vjp_batch` into a zeroed parameter gradient of its own; the built-in
+    /// networks override it to skip the weight-gradient products.
     fn vjp_batch_inputs<F>(
         &self,
         params: &[f64],
