@@ -706,7 +706,8 @@ const VALIDATION_CHUNK: usize = 1024;
 
 /// The most rows (data points × latent samples) one member pass hands the network at once,
 /// unless a single data point's samples are more. A training step's minibatch (16 × 10 rows by
-/// default) and the paper's adaptation fits stay within one pass, so their sums run as before.
+/// default) stays within one pass, so its sums run as before; a full-batch VI fit of a long
+/// history runs in several.
 pub const ROWS_PER_PASS: usize = 2048;
 
 impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
