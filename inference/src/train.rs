@@ -1048,10 +1048,6 @@ mod tests {
             // The one-pass engine handed over all 40 points' rows; the bounded one, 3 points.
             assert_eq!(largest.load(Ordering::Relaxed), 40 * config.latent_samples);
             let seen_full = full_adjoints.load(Ordering::Relaxed);
-            let (mut a, mut b) = (one_pass.init_state(), bounded.init_state());
-            largest.store(0, Ordering::Relaxed);
-            one_pass.step(&mut a).unwrap();
-            bounded.step(&mut b).unwrap();
             largest.store(0, Ordering::Relaxed);
             bounded.step(&mut b).unwrap();
             assert_eq!(largest.load(Ordering::Relaxed), 3 * config.latent_samples);
