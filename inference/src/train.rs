@@ -9,7 +9,8 @@
 //! KL is analytic and *not* divided by the batch size. Network gradients come from the
 //! adjoint pass ([`Network::vjp_batch`]); its input cotangents give ∂L/∂z, which the
 //! reparameterisation maps to (μ, log σ); the KL gradient is taken by num-dual forward mode on
-//! the generic [`kl_diag_normal`]. Each member draws its own data order and noise from its own
+//! the generic terms of [`kl_diag_normal`](ofm_dsl::distributions::kl_diag_normal)
+//! ([`kl_normal_term`]). Each member draws its own data order and noise from its own
 //! RNG stream, so results are bit-identical for any thread count.
 //!
 //! The same engine with θ frozen and only one trainable object is VI adaptation
@@ -18,11 +19,12 @@
 use crate::engine::{Engine, StepError, Telemetry};
 use crate::optim::{Adam, AdamState, Optimizer, first_non_finite};
 use crate::rng::EngineRng;
-use ofm_dsl::distributions::{DiagNormal, kl_diag_normal};
+use nalgebra::{Const, U1};
+use ofm_dsl::distributions::{DiagNormal, kl_normal_term};
 use ofm_dsl::model::{DataError, Model, Transition};
 use ofm_dsl::network::{Batch, BatchGrads, Network};
 use ofm_dsl::outcome::Likelihood;
-use ofm_dsl::scalar::{Dual64, log_sum_exp};
+use ofm_dsl::scalar::{DualSVec64, log_sum_exp};
 use rand::RngExt;
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
@@ -588,37 +590,29 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
     }
 
     /// KL(q ‖ p) of trainable objects and its gradient w.r.t. (μ, log σ), by forward mode.
+    ///
+    /// The KL is a sum of one term per coordinate ([`kl_normal_term`]), so one pass per
+    /// coordinate with its two directions gives the whole gradient: an exponential and a
+    /// logarithm per coordinate, where 2d passes over each object's sum took 4d of each. This
+    /// runs between the members' parallel region and the update, with one thread working.
     fn kl_and_grad(&self, state: &TrainState, d_mean: &mut [f64], d_log_std: &mut [f64]) -> f64 {
         let d = self.model.latent_dim();
-        let prior = self.model.prior();
+        let (prior_mean, prior_std) = (self.model.prior().mean(), self.model.prior().std());
         let mut kl = 0.0;
-        let (mut mean, mut log_std): (Vec<Dual64>, Vec<Dual64>) = (Vec::new(), Vec::new());
         for k in (0..self.n_objects).filter(|&k| self.trainable[k]) {
-            let r = k * d..(k + 1) * d;
-            mean.clear();
-            mean.extend(state.q_mean[r.clone()].iter().map(|&x| Dual64::from(x)));
-            log_std.clear();
-            log_std.extend(state.q_log_std[r].iter().map(|&x| Dual64::from(x)));
-            // 2d forward passes of a d-term sum: negligible next to the network.
-            for j in 0..2 * d {
-                let seed = if j < d {
-                    &mut mean[j]
-                } else {
-                    &mut log_std[j - d]
-                };
-                seed.eps = 1.0;
-                let v = kl_diag_normal(&mean, &log_std, prior);
-                if j < d {
-                    mean[j].eps = 0.0;
-                    d_mean[k * d + j] += v.eps;
-                } else {
-                    log_std[j - d].eps = 0.0;
-                    d_log_std[k * d + j - d] += v.eps;
-                }
-                if j == 0 {
-                    kl += v.re;
-                }
+            // Summed from zero in coordinate order, as `kl_diag_normal` sums an object's terms.
+            let mut object_kl = 0.0;
+            for i in 0..d {
+                let j = k * d + i;
+                let mean = DualSVec64::<2>::from_re(state.q_mean[j]).derivative(0);
+                let log_std = DualSVec64::<2>::from_re(state.q_log_std[j]).derivative(1);
+                let term = kl_normal_term(mean, log_std, prior_mean[i], prior_std[i]);
+                let grad = term.eps.unwrap_generic(Const::<2>, U1);
+                object_kl += term.re;
+                d_mean[j] += grad[0];
+                d_log_std[j] += grad[1];
             }
+            kl += object_kl;
         }
         kl
     }
@@ -1057,5 +1051,94 @@ mod tests {
                 assert!(seen_full > 0);
             }
         }
+    }
+
+    /// The KL and its gradient, one forward pass per coordinate, equal forward mode on the
+    /// whole [`kl_diag_normal`](ofm_dsl::distributions::kl_diag_normal) (2d passes per object,
+    /// as the engine took them before) bit for bit, and the closed form ∂/∂μ = (μ − m₀)/s₀²,
+    /// ∂/∂ρ = e^{2ρ}/s₀² − 1 to within 1e-12 (rounding of a few operations on values of
+    /// order 10); objects whose q is not trainable add nothing.
+    #[test]
+    fn kl_gradient_per_coordinate_equals_forward_mode_on_the_whole_sum() {
+        use ofm_dsl::distributions::kl_diag_normal;
+        use ofm_dsl::scalar::Dual64;
+        let (prior_mean, prior_std) = (vec![0.5, -1.0, 0.0], vec![2.0, 0.3, 1.0]);
+        let model = Model::builder()
+            .objects(
+                Latents::per_object(3)
+                    .prior(Prior::diagonal(prior_mean.clone(), prior_std.clone())),
+            )
+            .observed(Features::new(&["a"]))
+            .dynamics(Ensemble::of(2, Mlp::new([4])))
+            .outcome(Gaussian::heteroscedastic().min_scale(0.1))
+            .seed(5)
+            .build()
+            .unwrap();
+        let data = four_objects();
+        let engine = TrainEngine::new(&model, &data, 4, TrainConfig::default()).unwrap();
+        let mut state = engine.init_state();
+        for (i, (m, s)) in state
+            .q_mean
+            .iter_mut()
+            .zip(&mut state.q_log_std)
+            .enumerate()
+        {
+            *m = (i as f64 * 0.7).sin() * 3.0;
+            *s = (i as f64 * 0.3).cos() - 0.5;
+        }
+        let n_q = state.q_mean.len();
+        let (mut gm, mut gs) = (vec![0.0; n_q], vec![0.0; n_q]);
+        let kl = engine.kl_and_grad(&state, &mut gm, &mut gs);
+
+        let mut expected_kl = 0.0;
+        for k in 0..4 {
+            let r = k * 3..(k + 1) * 3;
+            let mut mean: Vec<Dual64> = state.q_mean[r.clone()].iter().map(|&x| x.into()).collect();
+            let mut log_std: Vec<Dual64> = state.q_log_std[r.clone()]
+                .iter()
+                .map(|&x| x.into())
+                .collect();
+            expected_kl += kl_diag_normal(&mean, &log_std, model.prior()).re;
+            for i in 0..3 {
+                mean[i].eps = 1.0;
+                let by_mean = kl_diag_normal(&mean, &log_std, model.prior()).eps;
+                mean[i].eps = 0.0;
+                log_std[i].eps = 1.0;
+                let by_log_std = kl_diag_normal(&mean, &log_std, model.prior()).eps;
+                log_std[i].eps = 0.0;
+                let j = k * 3 + i;
+                assert_eq!(
+                    gm[j].to_bits(),
+                    by_mean.to_bits(),
+                    "∂/∂μ of object {k}[{i}]"
+                );
+                assert_eq!(
+                    gs[j].to_bits(),
+                    by_log_std.to_bits(),
+                    "∂/∂ρ of object {k}[{i}]"
+                );
+                let var_ratio = (2.0 * state.q_log_std[j]).exp() / (prior_std[i] * prior_std[i]);
+                let closed_mean = (state.q_mean[j] - prior_mean[i]) / (prior_std[i] * prior_std[i]);
+                assert!((gm[j] - closed_mean).abs() <= 1e-12 * closed_mean.abs().max(1.0));
+                assert!((gs[j] - (var_ratio - 1.0)).abs() <= 1e-12 * var_ratio.max(1.0));
+            }
+        }
+        assert_eq!(kl.to_bits(), expected_kl.to_bits());
+
+        // Adapting object 3 alone: the other objects' coordinates stay untouched.
+        let adapting = TrainEngine::adaptation(&model, &data, 3, TrainConfig::default()).unwrap();
+        let (mut adapt_mean, mut adapt_log_std) = (vec![0.0; n_q], vec![0.0; n_q]);
+        let kl_3 = adapting.kl_and_grad(&state, &mut adapt_mean, &mut adapt_log_std);
+        assert!(
+            adapt_mean[..9]
+                .iter()
+                .chain(&adapt_log_std[..9])
+                .all(|&g| g == 0.0)
+        );
+        assert_eq!(adapt_mean[9..], gm[9..]);
+        assert_eq!(adapt_log_std[9..], gs[9..]);
+        let r = 9..12;
+        let only_3 = kl_diag_normal(&state.q_mean[r.clone()], &state.q_log_std[r], model.prior());
+        assert_eq!(kl_3.to_bits(), only_3.to_bits());
     }
 }

@@ -10,7 +10,7 @@ mod normal;
 
 pub(crate) use bernoulli::bernoulli_entropy as bernoulli_entropy_pub;
 pub use bernoulli::{Bernoulli, bernoulli_logit_log_prob};
-pub use normal::{DiagNormal, kl_diag_normal, normal_log_density};
+pub use normal::{DiagNormal, kl_diag_normal, kl_normal_term, normal_log_density};
 
 use rand::Rng;
 

@@ -18,12 +18,19 @@ pub fn normal_log_density<D: Scalar>(x: D, mean: D, std: D) -> D {
 pub fn kl_diag_normal<D: Scalar>(mean: &[D], log_std: &[D], prior: &DiagNormal) -> D {
     let mut kl = D::zero();
     for i in 0..mean.len() {
-        let (m0, s0) = (prior.mean[i], prior.std[i]);
-        let var_ratio = (log_std[i] * 2.0).exp() / (s0 * s0);
-        let d = (mean[i] - m0) / s0;
-        kl += (var_ratio + d * d - 1.0 - var_ratio.ln()) * 0.5;
+        kl += kl_normal_term(mean[i], log_std[i], prior.mean[i], prior.std[i]);
     }
     kl
+}
+
+/// One coordinate's term of [`kl_diag_normal`]: KL(N(μ, e^{2ρ}) ‖ N(m₀, s₀²)), generic over the
+/// scalar. The KL of a diagonal Gaussian is the sum of these, so each coordinate's gradient
+/// needs only its own term.
+#[inline]
+pub fn kl_normal_term<D: Scalar>(mean: D, log_std: D, prior_mean: f64, prior_std: f64) -> D {
+    let var_ratio = (log_std * 2.0).exp() / (prior_std * prior_std);
+    let d = (mean - prior_mean) / prior_std;
+    (var_ratio + d * d - 1.0 - var_ratio.ln()) * 0.5
 }
 
 /// A Gaussian with diagonal covariance: the prior p(z) and the variational posteriors q(z).
