@@ -593,7 +593,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
     ///
     /// The KL is a sum of one term per coordinate ([`kl_normal_term`]), so one pass per
     /// coordinate with its two directions gives the whole gradient: an exponential and a
-    /// logarithm per coordinate, where 2d passes over each object's sum took 4d of each. This
+    /// logarithm per coordinate, where 2d passes over each object's sum took 2d² of each. This
     /// runs between the members' parallel region and the update, with one thread working.
     fn kl_and_grad(&self, state: &TrainState, d_mean: &mut [f64], d_log_std: &mut [f64]) -> f64 {
         let d = self.model.latent_dim();
