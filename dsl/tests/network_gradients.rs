@@ -7,8 +7,8 @@
 use num_dual::{Dual64, DualSVec64};
 use ofm_dsl::network::fallback::vjp_by_forward_mode;
 use ofm_dsl::network::{
-    Activation, Architecture, Batch, BatchGrads, GraphNet, IoDims, Mlp, Network, ObjectCount,
-    Precision, Relation, Sample,
+    Activation, Batch, BatchGrads, GraphNet, IoDims, Mlp, Network, ObjectCount, Precision,
+    Relation, Sample,
 };
 use proptest::prelude::*;
 use rand::rngs::ChaCha8Rng;
@@ -514,12 +514,12 @@ fn params_accumulate_and_inputs_are_overwritten() {
 
 /// `vjp_batch_inputs` writes the input gradients `vjp_batch` writes, bit for bit, and leaves
 /// `grads.params` as it was: for the MLP's own pass (both precisions, with and without the
-/// latent re-injected, a batch past one vector of columns) and the graph network's default.
+/// latent re-injected, a batch past one vector of columns), the graph network's own pass, and
+/// the trait's default (a wrapped graph network whose adjoint is the forward-mode fallback).
 #[test]
 fn input_only_adjoint_writes_the_full_adjoints_inputs_and_leaves_params_alone() {
     let mut r = rng(19);
     let dims = throwing_dims();
-    let mut cases: Vec<(String, Architecture)> = Vec::new();
     for precision in [Precision::F64, Precision::F32] {
         for reinject in [false, true] {
             let mut net = Mlp::new([16, 64]).relu().gradient_precision(precision);
@@ -527,44 +527,47 @@ fn input_only_adjoint_writes_the_full_adjoints_inputs_and_leaves_params_alone() 
                 net = net.reinject_latents();
             }
             net.bind(&dims).unwrap();
-            cases.push((format!("mlp {precision:?} reinject={reinject}"), net.into()));
+            let what = format!("mlp {precision:?} reinject={reinject}");
+            check_input_only_adjoint(&what, &net, &[1], &mut r);
         }
     }
     let graph = stacking_net(2, 2, Relation::AboveToBelow, Activation::Tanh);
-    cases.push(("graph".into(), graph.into()));
-    for (what, net) in cases {
-        let io = net.io();
-        let counts: &[usize] = if io.objects == dims.objects {
-            &[1]
-        } else {
-            &[2, 5, 3]
-        };
-        let p = params_for(&net, &mut r);
-        let b = batch_for(&io, 37, counts, &mut r);
-        let cot = uniform(&mut r, io.outputs * b.len(), 1.0);
-        let full = adjoint(&net, &p, &b, &cot);
-        let mut got = BatchGrads::zeros(p.len(), &b);
-        got.params.iter_mut().for_each(|v| *v = 7.0);
-        got.latents.iter_mut().for_each(|v| *v = 99.0);
-        net.vjp_batch_inputs(&p, &b, |_, d| d.copy_from_slice(&cot), &mut got);
-        assert!(
-            got.params.iter().all(|&v| v == 7.0),
-            "{what}: params touched"
-        );
-        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        assert_eq!(bits(&got.latents), bits(&full.latents), "{what}: latents");
-        assert_eq!(bits(&got.globals), bits(&full.globals), "{what}: globals");
-        assert_eq!(bits(&got.objects), bits(&full.objects), "{what}: objects");
-        // An empty parameter gradient is allowed.
-        let mut bare = BatchGrads::zeros(0, &b);
-        net.vjp_batch_inputs(&p, &b, |_, d| d.copy_from_slice(&cot), &mut bare);
-        assert!(bare.params.is_empty(), "{what}");
-        assert_eq!(
-            bits(&bare.latents),
-            bits(&full.latents),
-            "{what}: latents, no params"
-        );
-    }
+    check_input_only_adjoint("graph", &graph, &[2, 5, 3], &mut r);
+    let by_default = LargestBatch {
+        net: graph,
+        largest: Default::default(),
+    };
+    check_input_only_adjoint("default", &by_default, &[2, 5, 3], &mut r);
+}
+
+/// One case of the test above, on a batch of 37 samples with `counts` objects in turn.
+fn check_input_only_adjoint<N: Network>(what: &str, net: &N, counts: &[usize], r: &mut ChaCha8Rng) {
+    let io = net.io();
+    let p = params_for(net, r);
+    let b = batch_for(&io, 37, counts, r);
+    let cot = uniform(r, io.outputs * b.len(), 1.0);
+    let full = adjoint(net, &p, &b, &cot);
+    let mut got = BatchGrads::zeros(p.len(), &b);
+    got.params.iter_mut().for_each(|v| *v = 7.0);
+    got.latents.iter_mut().for_each(|v| *v = 99.0);
+    net.vjp_batch_inputs(&p, &b, |_, d| d.copy_from_slice(&cot), &mut got);
+    assert!(
+        got.params.iter().all(|&v| v == 7.0),
+        "{what}: params touched"
+    );
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&got.latents), bits(&full.latents), "{what}: latents");
+    assert_eq!(bits(&got.globals), bits(&full.globals), "{what}: globals");
+    assert_eq!(bits(&got.objects), bits(&full.objects), "{what}: objects");
+    // An empty parameter gradient is allowed.
+    let mut bare = BatchGrads::zeros(0, &b);
+    net.vjp_batch_inputs(&p, &b, |_, d| d.copy_from_slice(&cot), &mut bare);
+    assert!(bare.params.is_empty(), "{what}");
+    assert_eq!(
+        bits(&bare.latents),
+        bits(&full.latents),
+        "{what}: latents, no params"
+    );
 }
 
 // ---------------------------------------------------------------- stacking graph network

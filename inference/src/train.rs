@@ -508,8 +508,7 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         let scale = self.data.len() as f64 / batch_idx.len() as f64 / s_count as f64;
         let train_theta = self.config.train_theta;
         if train_theta {
-            grads.params.clear();
-            grads.params.resize(params.len(), 0.0);
+            grads.reset_params(params.len());
         }
         *loss = 0.0;
         d_mean.clear();

@@ -328,8 +328,14 @@ impl BatchGrads {
 
     /// Resizes for `batch` and zeroes everything, keeping allocations.
     pub fn reset(&mut self, n_params: usize, batch: &Batch) {
-        zero_resized(&mut self.params, n_params);
+        self.reset_params(n_params);
         self.reset_inputs(batch);
+    }
+
+    /// Resizes the parameter gradient to `n_params` and zeroes it, leaving the input gradients
+    /// as they are.
+    pub fn reset_params(&mut self, n_params: usize) {
+        zero_resized(&mut self.params, n_params);
     }
 
     /// Resizes the input gradients for `batch` and zeroes them, leaving `params` as it is (so
