@@ -288,9 +288,10 @@ struct MemberWork {
     /// Each row's outcome.
     ys: Vec<f64>,
     loss: f64,
-    /// ∂(member's expected NLL)/∂μ, objects × L.
+    /// ∂(member's expected NLL)/∂μ, objects × L; the step divides it by the member count
+    /// ([`MemberWork::divide_latent_grads`]).
     d_mean: Vec<f64>,
-    /// ∂/∂log σ, objects × L.
+    /// ∂/∂log σ, likewise.
     d_log_std: Vec<f64>,
     /// The first non-finite entry of the θ gradient, if any.
     bad_theta: Option<(usize, f64)>,
@@ -298,6 +299,18 @@ struct MemberWork {
     /// computed in the pass and swapped in only if the whole step is accepted.
     next_params: Vec<f64>,
     next_opt: AdamState,
+}
+
+impl MemberWork {
+    /// Divides the latents' gradients by the number of members, whose mean the step takes:
+    /// in the member's own task, so that the serial sum after the parallel region only adds
+    /// (the same values as dividing there).
+    fn divide_latent_grads(&mut self, members: usize) {
+        let members = members as f64;
+        for g in self.d_mean.iter_mut().chain(&mut self.d_log_std) {
+            *g /= members;
+        }
+    }
 }
 
 /// The training-phase engine over a model, its data and its objects.
@@ -485,7 +498,6 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
     /// time, so that the pass's buffers stay the same size however much data there is; with θ
     /// frozen the adjoint skips dL/dθ.
     fn member_pass(&self, params: &[f64], q_mean: &[f64], q_std: &[f64], w: &mut MemberWork) {
-        let d = self.model.latent_dim();
         let s_count = self.config.latent_samples;
         let net = self.model.net();
         let outcome = self.model.outcome();
@@ -517,31 +529,8 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         d_log_std.resize(q_mean.len(), 0.0);
         let mut eps_at = 0;
         for points in batch_idx.chunks((self.rows_per_pass / s_count).max(1)) {
-            batch.clear();
-            ys.clear();
             let pass_start = eps_at;
-            // Written straight into the batch's rows a value at a time (the buffers keep their
-            // capacity from step to step): a row is a few values, for which
-            // `extend_from_slice`'s call to `memcpy` cost more than the copy.
-            let mut end = 0;
-            for &t in points {
-                let objs = self.data.objects_of(t);
-                let (globals, features) = (self.data.globals_of(t), self.data.features_of(t));
-                let y = self.data.outcomes[t];
-                for _ in 0..s_count {
-                    ys.push(y);
-                    globals.iter().for_each(|&v| batch.globals.push(v));
-                    features.iter().for_each(|&v| batch.objects.push(v));
-                    for &k in objs {
-                        for j in k * d..(k + 1) * d {
-                            batch.latents.push(q_mean[j] + q_std[j] * eps[eps_at]);
-                            eps_at += 1;
-                        }
-                    }
-                    end += objs.len();
-                    batch.offsets.push(end);
-                }
-            }
+            eps_at += self.fill_rows(points, q_mean, q_std, &eps[pass_start..], batch, ys);
             grads.reset_inputs(batch);
             let cotangent = |out: &[f64], d_out: &mut [f64]| {
                 *loss += -scale * outcome.log_likelihood_and_grad_rows(out, ys, d_out);
@@ -552,27 +541,117 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
             } else {
                 net.vjp_batch_inputs(params, batch, cotangent, grads);
             }
-            // grads.latents and ε run in the order the batch was built in.
-            let mut at = 0;
-            for &t in points {
-                let objs = self.data.objects_of(t);
-                for _ in 0..s_count {
-                    for &k in objs {
-                        for j in k * d..(k + 1) * d {
-                            let (dz, e) = (grads.latents[at], eps[pass_start + at]);
-                            d_mean[j] += dz;
-                            d_log_std[j] += dz * q_std[j] * e;
-                            at += 1;
-                        }
-                    }
-                }
-            }
+            self.scatter_latent_grads(points, q_std, &eps[pass_start..], grads, d_mean, d_log_std);
         }
         *bad_theta = if train_theta {
             first_non_finite(&grads.params)
         } else {
             None
         };
+    }
+
+    /// Writes the rows of `points` (each point's `latent_samples` rows in turn, its latents
+    /// `z = μ + σ ⊙ ε` from the noise `eps` in the same order) into `batch` and their outcomes
+    /// into `ys`, and returns how many noise values they used.
+    ///
+    /// The buffers are sized once and filled through slices: pushed a value at a time, each
+    /// push reloaded its vector's length and capacity (the compiler cannot tell the vectors
+    /// apart), which made this loop a tenth of a training step.
+    fn fill_rows(
+        &self,
+        points: &[usize],
+        q_mean: &[f64],
+        q_std: &[f64],
+        eps: &[f64],
+        batch: &mut Batch,
+        ys: &mut Vec<f64>,
+    ) -> usize {
+        let (d, s_count) = (self.model.latent_dim(), self.config.latent_samples);
+        let (g, f) = (self.data.g, self.data.f);
+        let data = &self.data;
+        let objects: usize = points.iter().map(|&t| data.objects_of(t).len()).sum();
+        let rows = points.len() * s_count;
+        // Every value is overwritten below, so the buffers are only resized (which keeps
+        // their allocations and, at a training step's fixed sizes, writes nothing).
+        ys.resize(rows, 0.0);
+        batch.globals.resize(rows * g, 0.0);
+        batch.objects.resize(objects * s_count * f, 0.0);
+        batch.latents.resize(objects * s_count * d, 0.0);
+        batch.offsets.resize(rows + 1, 0);
+        batch.offsets[0] = 0;
+        let (mut ys_rest, mut globals_rest) = (&mut ys[..], &mut batch.globals[..]);
+        let (mut features_rest, mut latents_rest) =
+            (&mut batch.objects[..], &mut batch.latents[..]);
+        let (mut offsets_rest, mut eps_rest) = (&mut batch.offsets[1..], eps);
+        let mut end = 0;
+        for &t in points {
+            let objs = data.objects_of(t);
+            let (globals, features) = (data.globals_of(t), data.features_of(t));
+            let latent_len = objs.len() * d;
+            ys_rest = fill_next(ys_rest, s_count, |ys| ys.fill(data.outcomes[t]));
+            globals_rest = fill_next(globals_rest, s_count * g, |out| repeat_row(out, globals));
+            features_rest = fill_next(features_rest, s_count * features.len(), |out| {
+                repeat_row(out, features)
+            });
+            let (eps_t, rest) = eps_rest.split_at(s_count * latent_len);
+            eps_rest = rest;
+            latents_rest = fill_next(latents_rest, s_count * latent_len, |out| {
+                // An object's block in every row in turn, its μ and σ taken once; slices of
+                // length d, so that the loop over coordinates checks no bounds.
+                for (at, &k) in (0..).step_by(d.max(1)).zip(objs) {
+                    let (mean, std) = (&q_mean[k * d..][..d], &q_std[k * d..][..d]);
+                    for row in (at..out.len()).step_by(latent_len.max(1)) {
+                        let (z, e) = (&mut out[row..][..d], &eps_t[row..][..d]);
+                        for i in 0..d {
+                            z[i] = mean[i] + std[i] * e[i];
+                        }
+                    }
+                }
+            });
+            offsets_rest = fill_next(offsets_rest, s_count, |offsets| {
+                for offset in offsets {
+                    end += objs.len();
+                    *offset = end;
+                }
+            });
+        }
+        eps.len() - eps_rest.len()
+    }
+
+    /// Adds the latents' gradients of the rows [`fill_rows`](Self::fill_rows) wrote for
+    /// `points` into `d_mean` and `d_log_std` (through `z = μ + σ ⊙ ε`), row by row in the
+    /// order the rows were written.
+    fn scatter_latent_grads(
+        &self,
+        points: &[usize],
+        q_std: &[f64],
+        eps: &[f64],
+        grads: &BatchGrads,
+        d_mean: &mut [f64],
+        d_log_std: &mut [f64],
+    ) {
+        let (d, s_count) = (self.model.latent_dim(), self.config.latent_samples);
+        let (mut dz_rest, mut eps_rest) = (&grads.latents[..], eps);
+        for &t in points {
+            let objs = self.data.objects_of(t);
+            let len = s_count * objs.len() * d;
+            let ((dz_t, dz_next), (eps_t, eps_next)) =
+                (dz_rest.split_at(len), eps_rest.split_at(len));
+            (dz_rest, eps_rest) = (dz_next, eps_next);
+            let latent_len = objs.len() * d;
+            for row in (0..len).step_by(latent_len.max(1)) {
+                for (at, &k) in (row..).step_by(d.max(1)).zip(objs) {
+                    let (dz, e) = (&dz_t[at..][..d], &eps_t[at..][..d]);
+                    let (d_mean, d_log_std) =
+                        (&mut d_mean[k * d..][..d], &mut d_log_std[k * d..][..d]);
+                    let std = &q_std[k * d..][..d];
+                    for i in 0..d {
+                        d_mean[i] += dz[i];
+                        d_log_std[i] += dz[i] * std[i] * e[i];
+                    }
+                }
+            }
+        }
     }
 
     /// Draws the member's next minibatch and noise from its loader into `w` and runs its pass.
@@ -697,6 +776,27 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
 /// Validation points per pass of [`TrainEngine::validation_nlpd`].
 const VALIDATION_CHUNK: usize = 1024;
 
+/// Hands `f` the first `n` elements of `rest` and returns the others.
+fn fill_next<T>(rest: &mut [T], n: usize, f: impl FnOnce(&mut [T])) -> &mut [T] {
+    let (head, tail) = rest.split_at_mut(n);
+    f(head);
+    tail
+}
+
+/// Fills `out` with copies of `row`, element by element: the rows are a few values, for which
+/// `copy_from_slice`'s call to `memcpy` costs more than the copy.
+#[inline]
+fn repeat_row(out: &mut [f64], row: &[f64]) {
+    if row.is_empty() {
+        return;
+    }
+    for chunk in out.chunks_exact_mut(row.len()) {
+        for (o, &v) in chunk.iter_mut().zip(row) {
+            *o = v;
+        }
+    }
+}
+
 /// The most rows (data points × latent samples) one member pass hands the network at once,
 /// unless a single data point's samples are more. A training step's minibatch (16 × 10 rows by
 /// default) stays within one pass, so its sums run as before; a full-batch VI fit of a long
@@ -728,6 +828,7 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
             loaders.par_iter_mut().enumerate().for_each(|(m, loader)| {
                 let mut w = lock(m);
                 self.draw_and_pass(loader, &members[m], q_mean, &q_std, &mut w);
+                w.divide_latent_grads(m_count);
                 if update_in_pass && w.loss.is_finite() && w.bad_theta.is_none() {
                     let w = &mut *w;
                     self.config.theta_optimizer.step_into(
@@ -771,6 +872,7 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
                             .theta_optimizer
                             .step(opt, params, &w.grads.params);
                         self.member_pass(params, &state.q_mean, &q_std, &mut w);
+                        w.divide_latent_grads(m_count);
                     });
                 Some((members, opts))
             }
@@ -782,10 +884,9 @@ impl<N: Network, L: Likelihood> Engine for TrainEngine<'_, N, L> {
         let mut loss_z = 0.0;
         for m in 0..m_count {
             let w = lock(m);
-            for i in 0..n_q {
-                gm[i] += w.d_mean[i] / m_count as f64;
-                gs[i] += w.d_log_std[i] / m_count as f64;
-            }
+            // (Each member's gradients were divided by the member count in its task.)
+            gm.iter_mut().zip(&w.d_mean).for_each(|(g, &d)| *g += d);
+            gs.iter_mut().zip(&w.d_log_std).for_each(|(g, &d)| *g += d);
             loss_z += w.loss / m_count as f64;
         }
         let kl = self.kl_and_grad(state, gm, gs);
