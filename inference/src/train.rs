@@ -1153,6 +1153,124 @@ mod tests {
         }
     }
 
+    /// The member pass's loss and latent gradients equal forward-mode differentiation (num-dual)
+    /// of the member's reparameterised loss `−scale Σ_rows ln p(y | f(x, μ + e^ρ ⊙ ε))` at the
+    /// pass's own noise, on transitions of two objects with per-object features, one of them
+    /// naming the same object twice and one drawn twice into the minibatch: the rows are laid out
+    /// as the network reads them and each gradient goes back to its object. Tolerance 1e-10
+    /// relative: the adjoint and forward mode round the same `f64` operations differently.
+    #[test]
+    fn member_pass_latent_gradients_equal_forward_mode() {
+        use ofm_dsl::scalar::{Dual64, DualNum};
+        let model = Model::builder()
+            .objects(Latents::per_object(2))
+            .observed(
+                Features::per_object(&["w"])
+                    .with_globals(&["a"])
+                    .objects(ObjectCount::Exactly(2)),
+            )
+            .dynamics(Ensemble::of(2, Mlp::new([8]).reinject_latents()))
+            .outcome(Gaussian::heteroscedastic().min_scale(0.1))
+            .seed(7)
+            .build()
+            .unwrap();
+        let data: Vec<Transition> = (0..12)
+            .map(|i| Transition {
+                objects: if i == 5 {
+                    vec![1, 1]
+                } else {
+                    vec![i % 3, (i + 1) % 3]
+                },
+                object_features: vec![(i as f64 * 0.3).sin(), (i as f64 * 0.7).cos()],
+                globals: vec![(i as f64 * 0.37).sin()],
+                outcome: (i as f64 * 0.11).cos(),
+            })
+            .collect();
+        let config = TrainConfig {
+            latent_samples: 3,
+            ..TrainConfig::default()
+        };
+        let engine = TrainEngine::new(&model, &data, 3, config).unwrap();
+        let state = engine.init_state();
+        let (d, s_count) = (2, 3);
+        let q_mean: Vec<f64> = (0..6).map(|j| 0.3 * j as f64 - 0.5).collect();
+        let q_log_std: Vec<f64> = (0..6).map(|j| -0.2 - 0.1 * j as f64).collect();
+        let q_std: Vec<f64> = q_log_std.iter().map(|s| s.exp()).collect();
+        let points = vec![0, 5, 7, 5];
+        let eps: Vec<f64> = (0..points.len() * s_count * 2 * d)
+            .map(|i| (i as f64 * 0.91).sin() * 1.5)
+            .collect();
+        let mut w = MemberWork {
+            batch_idx: points.clone(),
+            eps: eps.clone(),
+            ..MemberWork::default()
+        };
+        let params = &state.members[1];
+        engine.member_pass(params, &q_mean, &q_std, &mut w);
+
+        // The loss with dual parts in one direction: μ_j (`false`) or ρ_j (`true`).
+        let scale = data.len() as f64 / points.len() as f64 / s_count as f64;
+        let duals = |v: &[f64]| v.iter().map(|&x| Dual64::from(x)).collect::<Vec<_>>();
+        let loss = |direction: Option<(usize, bool)>| {
+            let theta = duals(params);
+            let mut total = Dual64::from(0.0);
+            let mut at = 0;
+            for &t in &points {
+                let objs = engine.data.objects_of(t);
+                let (globals, features) = (
+                    duals(engine.data.globals_of(t)),
+                    duals(engine.data.features_of(t)),
+                );
+                for _ in 0..s_count {
+                    let mut latents = Vec::new();
+                    for &k in objs {
+                        for j in k * d..(k + 1) * d {
+                            let tangent = |log_std| f64::from(direction == Some((j, log_std)));
+                            let mean = Dual64::new(q_mean[j], tangent(false));
+                            let log_std = Dual64::new(q_log_std[j], tangent(true));
+                            latents.push(mean + log_std.exp() * eps[at]);
+                            at += 1;
+                        }
+                    }
+                    let sample = Sample {
+                        globals: &globals,
+                        objects: &features,
+                        latents: &latents,
+                        n_objects: objs.len(),
+                    };
+                    let out = model.net().forward(&theta, &sample);
+                    total -= model
+                        .outcome()
+                        .log_likelihood(&out, engine.data.outcomes[t])
+                        * scale;
+                }
+            }
+            assert_eq!(at, eps.len(), "the oracle used every noise value");
+            total
+        };
+        let close = |a: f64, b: f64, what: &str| {
+            assert!(
+                (a - b).abs() <= 1e-10 * b.abs().max(1.0),
+                "{what}: pass {a}, forward mode {b}"
+            );
+        };
+        close(w.loss, loss(None).re, "loss");
+        for j in 0..6 {
+            close(
+                w.d_mean[j],
+                loss(Some((j, false))).eps,
+                &format!("∂/∂μ[{j}]"),
+            );
+            close(
+                w.d_log_std[j],
+                loss(Some((j, true))).eps,
+                &format!("∂/∂ρ[{j}]"),
+            );
+        }
+        // Every object was in the batch, so no gradient is zero.
+        assert!(w.d_mean.iter().chain(&w.d_log_std).all(|&g| g != 0.0));
+    }
+
     /// The KL and its gradient, one forward pass per coordinate, equal forward mode on the
     /// whole [`kl_diag_normal`](ofm_dsl::distributions::kl_diag_normal) (2d passes per object,
     /// as the engine took them before) bit for bit, and the closed form ∂/∂μ = (μ − m₀)/s₀²,
