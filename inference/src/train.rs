@@ -634,11 +634,11 @@ impl<'a, N: Network, L: Likelihood> TrainEngine<'a, N, L> {
         let (mut dz_rest, mut eps_rest) = (&grads.latents[..], eps);
         for &t in points {
             let objs = self.data.objects_of(t);
-            let len = s_count * objs.len() * d;
+            let latent_len = objs.len() * d;
+            let len = s_count * latent_len;
             let ((dz_t, dz_next), (eps_t, eps_next)) =
                 (dz_rest.split_at(len), eps_rest.split_at(len));
             (dz_rest, eps_rest) = (dz_next, eps_next);
-            let latent_len = objs.len() * d;
             for row in (0..len).step_by(latent_len.max(1)) {
                 for (at, &k) in (row..).step_by(d.max(1)).zip(objs) {
                     let (dz, e) = (&dz_t[at..][..d], &eps_t[at..][..d]);
