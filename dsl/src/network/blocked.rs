@@ -8,8 +8,9 @@
 //! weight gradient transposes its B a vector of rows at a time, in registers) and keep every
 //! partial sum of a block in registers.
 
-use super::kernel::{Real, Strided};
+use super::kernel::{Real, Strided, wide_vectors};
 use pulp::{Arch, Simd, WithSimd};
+use std::marker::PhantomData;
 use std::ops::Range;
 
 /// Rows of `C` one register block of [`gemm`] holds.
@@ -346,9 +347,9 @@ pub(super) fn gemm_in<T: Real>(
     // Two kernels, each compiled in its own function: inlined into one, the row blocks'
     // loops ran 1.1–1.4 × the instructions.
     if k <= B_IN_REGISTERS_MAX_K {
-        Arch::new().dispatch(FewTerms(product));
+        product.launch::<BInRegisters>(Dispatch);
     } else {
-        Arch::new().dispatch(product);
+        product.launch::<RowBlocks>(Dispatch);
     }
 }
 
@@ -363,10 +364,6 @@ struct Product<'a, T> {
     epilogue: Epilogue<'a, T>,
 }
 
-/// A [`Product`] of at most [`B_IN_REGISTERS_MAX_K`] terms, run by
-/// [`b_in_registers`](Product::b_in_registers).
-struct FewTerms<'a, T>(Product<'a, T>);
-
 /// How a [`Product`] runs once its epilogue is resolved to a [`Finish`].
 trait Kernel {
     fn run<T: Real, S: Simd, F: Finish<T>>(product: Product<'_, T>, simd: S, finish: F);
@@ -378,7 +375,7 @@ struct RowBlocks;
 impl Kernel for RowBlocks {
     #[inline(always)]
     fn run<T: Real, S: Simd, F: Finish<T>>(product: Product<'_, T>, simd: S, finish: F) {
-        if T::wide_registers::<S>() {
+        if const { wide_vectors::<T::Vector<S>>() } {
             product.run_by::<S, F, VECTORS>(simd, finish);
         } else {
             product.run_by::<S, F, VECTORS_NARROW>(simd, finish);
@@ -393,77 +390,129 @@ impl Kernel for BInRegisters {
     #[inline(always)]
     fn run<T: Real, S: Simd, F: Finish<T>>(product: Product<'_, T>, simd: S, finish: F) {
         // With AVX2's 16 registers, three or four rows of B take two vectors of columns each.
-        let wide = T::wide_registers::<S>();
+        if const { wide_vectors::<T::Vector<S>>() } {
+            match product.k {
+                1 => product.b_in_registers::<S, F, 1, VECTORS>(simd, finish),
+                2 => product.b_in_registers::<S, F, 2, VECTORS>(simd, finish),
+                3 => product.b_in_registers::<S, F, 3, VECTORS>(simd, finish),
+                4 => product.b_in_registers::<S, F, 4, VECTORS>(simd, finish),
+                k => unreachable!("B in registers for {k} terms"),
+            }
+            return;
+        }
         match product.k {
-            1 if wide => product.b_in_registers::<S, F, 1, VECTORS>(simd, finish),
             1 => product.b_in_registers::<S, F, 1, VECTORS_NARROW>(simd, finish),
-            2 if wide => product.b_in_registers::<S, F, 2, VECTORS>(simd, finish),
             2 => product.b_in_registers::<S, F, 2, VECTORS_NARROW>(simd, finish),
-            3 if wide => product.b_in_registers::<S, F, 3, VECTORS>(simd, finish),
             3 => product.b_in_registers::<S, F, 3, 2>(simd, finish),
-            4 if wide => product.b_in_registers::<S, F, 4, VECTORS>(simd, finish),
             4 => product.b_in_registers::<S, F, 4, 2>(simd, finish),
-            k => unreachable!("FewTerms of {k} terms"),
+            k => unreachable!("B in registers for {k} terms"),
         }
     }
 }
 
-impl<T: Real> WithSimd for Product<'_, T> {
-    type Output = ();
+/// Runs a vectorised function on some instruction set.
+trait Launch {
+    fn launch<W: WithSimd<Output = ()>>(self, work: W);
+}
 
-    #[inline(always)]
-    fn with_simd<S: Simd>(self, simd: S) {
-        self.finished::<RowBlocks, S>(simd);
+/// Pulp's run-time dispatch to the best instruction set of the machine.
+struct Dispatch;
+
+impl Launch for Dispatch {
+    fn launch<W: WithSimd<Output = ()>>(self, work: W) {
+        Arch::new().dispatch(work);
     }
 }
 
-impl<T: Real> WithSimd for FewTerms<'_, T> {
+/// The instruction set `S`, for tests of every path.
+///
+/// Outside the tests module so that its launches are compiled where [`Dispatch`]'s are: pulp's
+/// target-feature functions are copied into every codegen unit that calls them, and called from
+/// the tests module too they were compiled twice, doubling the release build of this crate's
+/// tests.
+#[cfg(test)]
+struct On<S>(S);
+
+#[cfg(test)]
+impl<S: Simd> Launch for On<S> {
+    fn launch<W: WithSimd<Output = ()>>(self, work: W) {
+        Simd::vectorize(self.0, work);
+    }
+}
+
+/// A [`Product`] whose epilogue is resolved to `F`, to be run by the kernel `By`.
+struct Resolved<'a, T, F, By> {
+    product: Product<'a, T>,
+    finish: F,
+    kernel: PhantomData<By>,
+}
+
+impl<T: Real, F: Finish<T>, By: Kernel> WithSimd for Resolved<'_, T, F, By> {
     type Output = ();
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
-        self.0.finished::<BInRegisters, S>(simd);
+        By::run(self.product, simd, self.finish);
     }
 }
 
 impl<T: Real> Product<'_, T> {
-    /// Runs the product by `By` with its epilogue resolved.
-    #[inline(always)]
-    fn finished<By: Kernel, S: Simd>(self, simd: S) {
+    /// Runs the product by `By` with its epilogue resolved, through `launch`. Each (kernel,
+    /// epilogue) pair is a dispatch of its own, and so a function of its own for each
+    /// instruction set: with the epilogue resolved inside one dispatch, every epilogue's kernel
+    /// was inlined into one function per float type and instruction set, and LLVM took 497 s
+    /// (540 s of CPU) over the release build of `ofm-dsl` on a 2-core Zen 1 machine, against
+    /// 281 s (308 s) this way.
+    fn launch<By: Kernel>(self, launch: impl Launch) {
+        fn by<T: Real, F: Finish<T>, By: Kernel>(
+            product: Product<'_, T>,
+            finish: F,
+            launch: impl Launch,
+        ) {
+            launch.launch(Resolved {
+                product,
+                finish,
+                kernel: PhantomData::<By>,
+            });
+        }
         match self.epilogue {
-            Epilogue::Store => By::run(self, simd, Stored),
+            Epilogue::Store => by::<T, _, By>(self, Stored, launch),
             Epilogue::Bias { bias, relu: false } => {
-                By::run(self, simd, Biased::<T, false> { bias })
+                by::<T, _, By>(self, Biased::<T, false> { bias }, launch)
             }
-            Epilogue::Bias { bias, relu: true } => By::run(self, simd, Biased::<T, true> { bias }),
-            Epilogue::PositiveMask { mask, rows } => By::run(self, simd, Masked { mask, rows }),
+            Epilogue::Bias { bias, relu: true } => {
+                by::<T, _, By>(self, Biased::<T, true> { bias }, launch)
+            }
+            Epilogue::PositiveMask { mask, rows } => {
+                by::<T, _, By>(self, Masked { mask, rows }, launch)
+            }
             Epilogue::Grid {
                 context,
                 stride,
                 latent,
                 relu: true,
-            } => By::run(
+            } => by::<T, _, By>(
                 self,
-                simd,
                 Gridded::<T, true> {
                     context,
                     stride,
                     latent,
                 },
+                launch,
             ),
             Epilogue::Grid {
                 context,
                 stride,
                 latent,
                 relu: false,
-            } => By::run(
+            } => by::<T, _, By>(
                 self,
-                simd,
                 Gridded::<T, false> {
                     context,
                     stride,
                     latent,
                 },
+                launch,
             ),
         }
     }
@@ -995,7 +1044,7 @@ impl<T: Real> WithSimd for Dots<'_, T> {
             // Two vectors of columns per block where there are 16 vector registers (AVX2), so
             // that each broadcast of A serves two multiply–adds; with one, broadcasts and
             // multiply–adds came one for one.
-            let pairs = if T::wide_registers::<S>() {
+            let pairs = if const { wide_vectors::<T::Vector<S>>() } {
                 0
             } else {
                 wide / (2 * lanes)
@@ -1021,7 +1070,7 @@ impl<T: Real> WithSimd for Dots<'_, T> {
             let shape = (self.m - i0, self.n - wide);
             // Sixteen accumulators with 32 vector registers, twelve with 16 (AVX2), where
             // sixteen spilled to the stack in the inner loop.
-            i0 += if T::wide_registers::<S>() {
+            i0 += if const { wide_vectors::<T::Vector<S>>() } {
                 match shape {
                     (1, _) => self.rows::<S, 1, 16>(simd, &tree, i0, wide),
                     (8.., 1 | 2) => self.rows::<S, 8, 2>(simd, &tree, i0, wide),
@@ -1571,9 +1620,9 @@ pub(super) mod tests {
             epilogue: Epilogue::Store,
         };
         if k <= B_IN_REGISTERS_MAX_K {
-            Simd::vectorize(simd, FewTerms(product));
+            product.launch::<BInRegisters>(On(simd));
         } else {
-            Simd::vectorize(simd, product);
+            product.launch::<RowBlocks>(On(simd));
         }
     }
 

@@ -19,7 +19,7 @@
 //! result differs from the dense product only by the rounding of the regrouped sums.
 
 use super::aligned::Aligned;
-use super::kernel::Real;
+use super::kernel::{Real, wide_vectors};
 use multiversion::multiversion;
 use std::iter::Zip;
 use std::slice::ChunksExact;
@@ -462,7 +462,7 @@ impl<'a, T: Real> FusedOutput<'a, T> {
 
     #[inline(always)]
     fn columns<S: pulp::Simd, const O: usize>(&mut self, simd: S) {
-        if T::wide_registers::<S>() {
+        if const { wide_vectors::<T::Vector<S>>() } {
             self.columns_by::<S, O, VECTORS>(simd);
         } else {
             self.columns_by::<S, O, VECTORS_NARROW>(simd);

@@ -57,7 +57,7 @@ pub(crate) trait Real:
     /// 16, so a kernel can size its blocks by this.
     #[inline(always)]
     fn wide_registers<S: Simd>() -> bool {
-        size_of::<Self::Vector<S>>() >= 64
+        wide_vectors::<Self::Vector<S>>()
     }
     /// Every lane `x`.
     fn splat<S: Simd>(simd: S, x: Self) -> Self::Vector<S>;
@@ -122,6 +122,13 @@ pub(crate) trait Real:
     /// [`blocked::gemm_abt`](super::blocked::gemm_abt) in this type, compiled once here like
     /// [`gemm`](Real::gemm).
     fn gemm_abt(m: usize, n: usize, k: usize, a: &[Self], b: &[Self], c: &mut [Self], ldc: usize);
+}
+
+/// [`Real::wide_registers`] as a constant function of the vector type: a kernel that branches
+/// on `const { wide_vectors::<T::Vector<S>>() }` is compiled for the side its instruction set
+/// takes only, where a branch on the method's result compiles both sides' register blocks.
+pub(crate) const fn wide_vectors<V>() -> bool {
+    size_of::<V>() >= 64
 }
 
 /// `Real` for a float type, with the names of pulp's vector operations on it.
