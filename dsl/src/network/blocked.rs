@@ -428,8 +428,8 @@ impl Launch for Dispatch {
 ///
 /// Outside the tests module so that its launches are compiled where [`Dispatch`]'s are: pulp's
 /// target-feature functions are copied into every codegen unit that calls them, and called from
-/// the tests module too they were compiled twice, doubling the release build of this crate's
-/// tests.
+/// the tests module too each kernel was compiled twice (55 AVX2 instances in the test build
+/// against the library's 26).
 #[cfg(test)]
 struct On<S>(S);
 
@@ -1128,7 +1128,7 @@ impl<T: Real> Dots<'_, T> {
                 }
             }
             let panel = &panel[..terms * width];
-            let wide_registers = T::wide_registers::<S>();
+            let wide_registers = const { wide_vectors::<T::Vector<S>>() };
             let mut i0 = 0;
             while i0 < m {
                 // At most twelve accumulators with 16 vector registers (AVX2), where sixteen

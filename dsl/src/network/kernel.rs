@@ -52,13 +52,6 @@ pub(crate) trait Real:
     type Vector<S: Simd>: Copy;
     /// `S`'s vector lanes of this type.
     fn lanes<S: Simd>() -> usize;
-    /// Whether `S`'s vectors are 512-bit: AVX-512, with 32 vector registers, against the 16 of
-    /// AVX2 (and the scalar fallback's). A register block sized for 32 spills to the stack on
-    /// 16, so a kernel can size its blocks by this.
-    #[inline(always)]
-    fn wide_registers<S: Simd>() -> bool {
-        wide_vectors::<Self::Vector<S>>()
-    }
     /// Every lane `x`.
     fn splat<S: Simd>(simd: S, x: Self) -> Self::Vector<S>;
     /// `a·b + c` lane by lane with one rounding.
@@ -124,9 +117,10 @@ pub(crate) trait Real:
     fn gemm_abt(m: usize, n: usize, k: usize, a: &[Self], b: &[Self], c: &mut [Self], ldc: usize);
 }
 
-/// [`Real::wide_registers`] as a constant function of the vector type: a kernel that branches
-/// on `const { wide_vectors::<T::Vector<S>>() }` is compiled for the side its instruction set
-/// takes only, where a branch on the method's result compiles both sides' register blocks.
+/// Whether vectors of type `V` are 512-bit: AVX-512, with 32 vector registers, against the 16 of
+/// AVX2 (and the scalar fallback's). A register block sized for 32 spills to the stack on 16, so
+/// a kernel sizes its blocks by this, as a constant (`const { wide_vectors::<T::Vector<S>>() }`)
+/// so that only the side its instruction set takes is compiled.
 pub(crate) const fn wide_vectors<V>() -> bool {
     size_of::<V>() >= 64
 }
